@@ -1,0 +1,114 @@
+"""The simulation: physics stepping, wheel commands, true pose, encoders and laser scans.
+
+The physics step is the largest step of at most the world's timestep (and at most 2 ms) that
+divides the laser period exactly, so scans fall on exact multiples of 1/rate in simulated time.
+Wheel targets follow cmd_vel through an acceleration ramp (a step command would spin the wheels).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from duckiesim import se2
+from duckiesim.drive import DiffDriveGeometry, EncoderNoise, WheelOdometry
+from duckiesim.lidar import Lidar
+from duckiesim.robot import RobotDescription
+from duckiesim.world import World
+
+MAX_TIMESTEP = 0.002
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    wheel_acceleration: float = 10.0  # rad/s^2 ramp on the wheel speed targets
+    encoder_noise: EncoderNoise = EncoderNoise()
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    """What the robot has at one laser instant, and the ground truth beside it."""
+
+    stamp: float
+    ranges: np.ndarray
+    odom_T_base: np.ndarray
+    map_T_base: np.ndarray  # ground truth
+    map_T_laser: np.ndarray  # ground truth, planar
+
+
+class Simulation:
+    def __init__(self, world: World, robot: RobotDescription, rng: np.random.Generator,
+                 config: SimConfig = SimConfig()):
+        self.world = world
+        self.robot = robot
+        self.config = config
+        self.model = world.model
+        period = robot.laser.period
+        timestep = min(self.model.opt.timestep, MAX_TIMESTEP)
+        self.steps_per_scan = max(1, math.ceil(period / timestep - 1e-9))
+        self.model.opt.timestep = period / self.steps_per_scan
+        self.data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, self.data)
+        self.geometry = DiffDriveGeometry(robot.wheel_radius, robot.wheel_separation, robot.axle_x)
+        self.lidar = Lidar(self.model, robot.laser, rng)
+        self.odometry = WheelOdometry(self.geometry, config.encoder_noise, rng)
+        self._root_body = world.body_id(robot.root_link)
+        root_joint = world.joint_id("root")
+        self._root_qpos = self.model.jnt_qposadr[root_joint]
+        self._root_dof = self.model.jnt_dofadr[root_joint]
+        self._wheel_qpos = [self.model.jnt_qposadr[world.joint_id(j)]
+                            for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
+        self._target = np.zeros(2)
+        self._scan_index = 0
+        self.odometry.update(*self.wheel_angles())
+
+    @property
+    def time(self) -> float:
+        return self._scan_index * self.robot.laser.period
+
+    @property
+    def timestep(self) -> float:
+        return self.model.opt.timestep
+
+    def set_cmd_vel(self, v: float, w: float) -> None:
+        self._target = np.array(self.geometry.wheel_speeds(v, w))
+
+    def map_T_base(self) -> np.ndarray:
+        """True planar pose of the root link (from qpos: no lag after a step)."""
+        qpos = self.data.qpos[self._root_qpos:self._root_qpos + 7]
+        w, x, y, z = qpos[3:7]
+        return np.array([qpos[0], qpos[1], se2.quaternion_to_yaw([x, y, z, w])])
+
+    def base_twist(self) -> tuple[float, float]:
+        """True (v, w) of the root link in its own frame."""
+        qvel = self.data.qvel[self._root_dof:self._root_dof + 6]
+        yaw = self.map_T_base()[2]
+        v = math.cos(yaw) * qvel[0] + math.sin(yaw) * qvel[1]
+        return v, float(qvel[5])
+
+    def wheel_angles(self) -> tuple[float, float]:
+        return float(self.data.qpos[self._wheel_qpos[0]]), float(self.data.qpos[self._wheel_qpos[1]])
+
+    def world_T_laser(self) -> np.ndarray:
+        world_T_base = np.eye(4)
+        world_T_base[:3, :3] = self.data.xmat[self._root_body].reshape(3, 3)
+        world_T_base[:3, 3] = self.data.xpos[self._root_body]
+        return world_T_base @ self.robot.base_T_laser_3d
+
+    def advance_to_next_scan(self) -> SensorFrame:
+        """Step the physics one laser period and return the scan and odometry at its end."""
+        max_change = self.config.wheel_acceleration * self.timestep
+        ctrl = self.data.ctrl
+        for _ in range(self.steps_per_scan):
+            ctrl[:] = ctrl + np.clip(self._target - ctrl, -max_change, max_change)
+            mujoco.mj_step(self.model, self.data)
+        self._scan_index += 1
+        mujoco.mj_kinematics(self.model, self.data)  # xpos/xmat lag qpos by one step otherwise
+        world_T_laser = self.world_T_laser()
+        ranges = self.lidar.scan(self.data, world_T_laser)
+        odom_T_base = self.odometry.update(*self.wheel_angles())
+        map_T_laser = se2.from_matrix(world_T_laser)
+        return SensorFrame(self.time, ranges, odom_T_base, self.map_T_base(), map_T_laser)

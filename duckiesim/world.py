@@ -1,0 +1,232 @@
+"""Worlds: an MJCF file (or a ROS map) plus the robot, composed into one MuJoCo model.
+
+The URDF becomes an MjSpec with a free joint on its root link, attached into the world at the start
+pose under the prefix ``<robot name>/``. Wheels get velocity actuators with the plugin's torque
+limit; their collision becomes a sphere of the wheel radius (a wide cylinder makes two edge
+contacts that scrub when turning); links the description marks frictionless (the caster) get zero
+friction. Every robot geom goes into ``ROBOT_GEOM_GROUP`` so that the laser can ignore it.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from duckiesim import resources, se2
+from duckiesim.errors import WorldError
+from duckiesim.robot import RobotDescription
+
+ROBOT_GEOM_GROUP = 5
+WHEEL_VELOCITY_GAIN = 20.0  # N m s / rad: stiff enough to hold a target speed under the load
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A world geom's footprint at laser height, for ground truth (maps, checks, drawing)."""
+
+    name: str
+    kind: str  # "box" | "cylinder" | "sphere"
+    center_xy: np.ndarray
+    yaw: float
+    half_size_xy: np.ndarray  # box half extents, or (radius, radius)
+
+    def polygon(self) -> np.ndarray:
+        """(4, 2) corners of a box in map (counter-clockwise)."""
+        hx, hy = self.half_size_xy
+        corners = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+        return se2.transform_points((*self.center_xy, self.yaw), corners)
+
+
+@dataclass
+class World:
+    """A compiled MuJoCo model of one world with one robot in it."""
+
+    name: str
+    source: str
+    model: mujoco.MjModel
+    spawn_map_T_base: np.ndarray
+    obstacles: list[Obstacle] = field(default_factory=list)
+    routes: dict = field(default_factory=dict)
+    robot_prefix: str = ""
+
+    def body_id(self, link: str) -> int:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, self.robot_prefix + link)
+
+    def joint_id(self, joint: str) -> int:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, self.robot_prefix + joint)
+
+
+def resolve_world(world: str | Path | None) -> Path:
+    """A shipped world's name or a path to an MJCF file (or a ROS map yaml)."""
+    if world is None:
+        world = "default"
+    path = Path(world)
+    if path.suffix or path.exists():
+        if not path.is_file():
+            raise WorldError(f"{path}: world file not found")
+        return path
+    shipped = resources.worlds_dir() / f"{world}.xml"
+    if not shipped.is_file():
+        raise WorldError(f"unknown world '{world}' (shipped: {', '.join(resources.shipped_worlds())}; or give a path)")
+    return shipped
+
+
+def _load_world_spec(path: Path) -> mujoco.MjSpec:
+    if path.suffix in (".yaml", ".yml"):
+        from duckiesim.world_from_map import spec_from_map
+
+        return spec_from_map(path)
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as error:
+        raise WorldError(f"{path}: not an MJCF world (XML error: {error})") from None
+    if root.tag != "mujoco":
+        raise WorldError(f"{path}: not an MJCF world (root element <{root.tag}>, expected <mujoco>)")
+    try:
+        return mujoco.MjSpec.from_file(str(path))
+    except Exception as error:  # mujoco raises ValueError with the parser's message
+        raise WorldError(f"{path}: MJCF error: {str(error).strip().splitlines()[0]}") from None
+
+
+def _spawn_pose(spec: mujoco.MjSpec) -> np.ndarray:
+    site = spec.site("spawn")
+    if site is None:
+        return np.zeros(3)
+    quat = np.asarray(site.quat, dtype=float)
+    if site.alt.type == mujoco.mjtOrientation.mjORIENTATION_EULER:
+        yaw = float(np.deg2rad(site.alt.euler[2]) if spec.compiler.degree else site.alt.euler[2])
+    else:
+        yaw = float(se2.quaternion_to_yaw([quat[1], quat[2], quat[3], quat[0]]))
+    return np.array([site.pos[0], site.pos[1], se2.wrap_angle(yaw)])
+
+
+def _robot_spec(robot: RobotDescription) -> mujoco.MjSpec:
+    try:
+        spec = mujoco.MjSpec.from_string(robot.urdf)
+    except Exception as error:
+        raise WorldError(f"robot '{robot.name}': MuJoCo rejects the URDF: {str(error).strip().splitlines()[0]}") from None
+    spec.compiler.fusestatic = True
+    spec.compiler.discardvisual = True
+    root = spec.worldbody.first_body()
+    if root is None or root.name != robot.root_link:
+        raise WorldError(f"robot '{robot.name}': root link '{robot.root_link}' missing after URDF import")
+    root.add_freejoint(name="root")
+    for body in spec.bodies:
+        for geom in body.geoms:
+            geom.group = ROBOT_GEOM_GROUP
+            # Collide with the world (contype 1) but never with the robot's own parts.
+            geom.contype, geom.conaffinity = 2, 1
+            if body.name in robot.wheel_links:
+                # A sphere of the wheel radius touches the floor at one point: no scrub when turning.
+                geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
+                geom.size = [robot.wheel_radius, 0, 0]
+                geom.pos = [0, 0, 0]
+                geom.friction = [1.0, 0.005, 0.0001]
+                geom.condim = 3
+            elif body.name in robot.frictionless_links:
+                # Contacts take the max friction of the pair unless one geom has priority.
+                geom.friction = [0.0, 0.0, 0.0]
+                geom.condim = 1
+                geom.priority = 1
+    return spec
+
+
+def _obstacles(model: mujoco.MjModel, data: mujoco.MjData, laser_height: float) -> list[Obstacle]:
+    obstacles = []
+    for geom_id in range(model.ngeom):
+        if model.geom_bodyid[geom_id] != 0 or model.geom_group[geom_id] == ROBOT_GEOM_GROUP:
+            continue
+        kind = model.geom_type[geom_id]
+        center = data.geom_xpos[geom_id]
+        rotation = data.geom_xmat[geom_id].reshape(3, 3)
+        size = model.geom_size[geom_id]
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom_id) or f"geom{geom_id}"
+        yaw = float(np.arctan2(rotation[1, 0], rotation[0, 0]))
+        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+            if abs(center[2] - laser_height) <= size[2]:
+                obstacles.append(Obstacle(name, "box", center[:2].copy(), yaw, size[:2].copy()))
+        elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            if abs(center[2] - laser_height) <= size[1]:
+                obstacles.append(Obstacle(name, "cylinder", center[:2].copy(), 0.0, np.array([size[0], size[0]])))
+        elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+            dz = abs(center[2] - laser_height)
+            if dz < size[0]:
+                radius = float(np.sqrt(size[0] ** 2 - dz**2))
+                obstacles.append(Obstacle(name, "sphere", center[:2].copy(), 0.0, np.array([radius, radius])))
+    return obstacles
+
+
+def _routes(path: Path) -> dict:
+    routes_file = path.with_suffix(".routes.yaml")
+    if not routes_file.is_file():
+        return {}
+    import yaml
+
+    try:
+        routes = yaml.safe_load(routes_file.read_text()) or {}
+    except yaml.YAMLError as error:
+        raise WorldError(f"{routes_file}: not valid YAML: {error}") from None
+    if not isinstance(routes, dict):
+        raise WorldError(f"{routes_file}: expected a mapping of route names")
+    return routes
+
+
+def build_world(robot: RobotDescription, world: str | Path | None = None,
+                start: np.ndarray | None = None, remove_geoms: tuple[str, ...] = (),
+                extra_geoms: tuple[dict, ...] = ()) -> World:
+    """Compose the world and the robot at ``start`` (default: the world's spawn pose).
+
+    ``remove_geoms`` / ``extra_geoms`` change the world without changing its map (experiments).
+    """
+    path = resolve_world(world)
+    spec = _load_world_spec(path)
+    spawn = _spawn_pose(spec)
+    map_T_base = spawn if start is None else np.asarray(start, dtype=float)
+    for name in remove_geoms:
+        geom = spec.geom(name)
+        if geom is None:
+            raise WorldError(f"{path}: no geom named '{name}' to remove")
+        spec.delete(geom)
+    for extra in extra_geoms:
+        spec.worldbody.add_geom(**extra)
+    if not any(g.type == mujoco.mjtGeom.mjGEOM_PLANE for g in spec.worldbody.geoms):
+        spec.worldbody.add_geom(name="duckiesim_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
+    prefix = f"{robot.name}/"
+    frame = spec.worldbody.add_frame(pos=[map_T_base[0], map_T_base[1], 0.0],
+                                     quat=[np.cos(map_T_base[2] / 2), 0, 0, np.sin(map_T_base[2] / 2)])
+    spec.attach(_robot_spec(robot), frame=frame, prefix=prefix)
+    for joint in (robot.left_wheel_joint, robot.right_wheel_joint):
+        actuator = spec.add_actuator(name=f"{prefix}{joint}_velocity", target=f"{prefix}{joint}",
+                                     trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        actuator.set_to_velocity(kv=WHEEL_VELOCITY_GAIN)
+        actuator.forcelimited = True
+        actuator.forcerange = [-robot.max_wheel_torque, robot.max_wheel_torque]
+    spec.option.timestep = min(spec.option.timestep, 0.002)
+    try:
+        model = spec.compile()
+    except Exception as error:
+        raise WorldError(f"{path}: does not compile with the robot: {str(error).strip().splitlines()[0]}") from None
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    result = World(name=path.stem, source=str(path), model=model, spawn_map_T_base=map_T_base,
+                   obstacles=_obstacles(model, data, float(robot.base_T_laser_3d[2, 3])),
+                   routes=_routes(path), robot_prefix=prefix)
+    _check_start_is_free(result, data, map_T_base)
+    return result
+
+
+def _check_start_is_free(world: World, data: mujoco.MjData, map_T_base: np.ndarray) -> None:
+    """A start inside an obstacle is a user error, found through MuJoCo's own contacts."""
+    model = world.model
+    for contact in data.contact[: data.ncon]:
+        groups = {model.geom_group[contact.geom1], model.geom_group[contact.geom2]}
+        kinds = {model.geom_type[contact.geom1], model.geom_type[contact.geom2]}
+        if ROBOT_GEOM_GROUP in groups and len(groups) == 2 and mujoco.mjtGeom.mjGEOM_PLANE not in kinds:
+            other = contact.geom1 if model.geom_group[contact.geom1] != ROBOT_GEOM_GROUP else contact.geom2
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom {other}"
+            x, y, yaw = map_T_base
+            raise WorldError(f"{world.source}: start {x:g},{y:g},{yaw:g} puts the robot inside obstacle '{name}'")
