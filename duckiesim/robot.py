@@ -304,6 +304,8 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
             notices.append(f"diff-drive plugin declares wheelDiameter {float(declared_diameter):g} m but the "
                            f"URDF geometry gives {2 * radius:g} m; using the geometry")
 
+    for notice in notices:
+        logger.warning("%s: %s", source, notice)
     laser = _laser_spec(root, source)
     if laser.link not in urdf_model.link_map:
         raise RobotDescriptionError(f"{source}: ray sensor references unknown link '{laser.link}'")

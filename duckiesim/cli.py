@@ -1,0 +1,183 @@
+"""The ``duckiesim`` command line: parses arguments and calls one library function per command.
+
+A user's mistake exits with status 2 and one line ``duckiesim: error: <what, where>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from duckiesim.errors import DuckiesimError
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage block: scripts parse it
+        raise DuckiesimError(f"{self.prog.split(' ', 1)[-1]}: {message}")
+
+
+def _pose(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        return tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,YAW (three numbers), got {text!r}") from None
+
+
+def _name_value(text: str) -> tuple[str, str]:
+    if "=" not in text or not text.split("=", 1)[0]:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    name, value = text.split("=", 1)
+    return name, value
+
+
+def _robot_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--arg", dest="robot_args", action="append", type=_name_value, default=None,
+                        metavar="NAME=VALUE", help="xacro argument (repeatable)")
+    parser.add_argument("--package", dest="packages", action="append", type=_name_value, default=None,
+                        metavar="NAME=DIR", help="resolve $(find NAME) and package://NAME/ to DIR (repeatable)")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="duckiesim", description="MuJoCo testbed for 2D-laser localization against ground truth.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log more")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    urdf = commands.add_parser("urdf", help="expand a xacro robot description to URDF")
+    urdf.add_argument("xacro", nargs="?", default=None, help="xacro or URDF file (default: shipped mybot)")
+    urdf.add_argument("-o", "--output", default=None, help="write here instead of standard output")
+    _robot_options(urdf)
+
+    run = commands.add_parser("run", help="simulate, localize and write results")
+    run.add_argument("--config", default=None, help="YAML run configuration (options below override it)")
+    run.add_argument("--world", default=None, help="shipped world name, MJCF file or ROS map yaml")
+    run.add_argument("--robot", default=None, help="robot xacro (default: shipped mybot)")
+    run.add_argument("--map", default=None, help="ROS map yaml for the localizer (default: the world's)")
+    drivers = run.add_mutually_exclusive_group()
+    drivers.add_argument("--trajectory", default=None, help="square | figure8 | explore | route | waypoint file")
+    drivers.add_argument("--teleop", action="store_const", const=True, default=None, help="drive with the keyboard")
+    run.add_argument("--duration", type=float, default=None, help="simulated seconds (default 60)")
+    run.add_argument("--seed", type=int, default=None, help="seed of the run's one random generator")
+    run.add_argument("--start", type=_pose, default=None, metavar="X,Y,YAW", help="true start pose")
+    run.add_argument("--localizer", default=None, choices=("none", "ekf-icp", "ekf-icp-seed"))
+    run.add_argument("--initial-pose", type=_pose, default=None, metavar="X,Y,YAW",
+                     help="start pose told to the localizer (default: the true start)")
+    run.add_argument("--save-scans", action="store_const", const=True, default=None, help="write scans.npz")
+    run.add_argument("--out", default=None, help="folder for the result files")
+    views = run.add_mutually_exclusive_group()
+    views.add_argument("--rrd", default=None, help="write a rerun recording")
+    views.add_argument("--spawn", action="store_true", help="stream to a rerun viewer")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _robot_options(run)
+
+    bench = commands.add_parser("bench", help="measure speed ratios in one process")
+    bench.add_argument("--json", default=None, help="also write the figures as JSON")
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
+    return parser
+
+
+def _cmd_urdf(args) -> int:
+    from duckiesim import outputs, resources
+    from duckiesim.robot import expand_xacro, parse_urdf
+
+    path = Path(args.xacro) if args.xacro else resources.default_robot()
+    urdf = expand_xacro(path, dict(args.robot_args or []), {k: Path(v) for k, v in (args.packages or [])})
+    parse_urdf(urdf, str(path))  # the same checks as a run, so a bad robot fails here too
+    if args.output:
+        outputs.atomic_write_text(args.output, urdf)
+    else:
+        sys.stdout.write(urdf)
+    return 0
+
+
+def _run_config(args):
+    from duckiesim import config as configuration
+
+    data = configuration.load_yaml(Path(args.config)) if args.config else {}
+    base = configuration.from_dict(configuration.RunConfig, data, args.config or "defaults")
+    overrides = {}
+    for key in ("world", "robot", "map", "trajectory", "teleop", "duration", "seed", "start", "localizer",
+                "initial_pose", "save_scans"):
+        value = getattr(args, key)
+        if value is not None:
+            overrides[key] = value
+    if args.robot_args:
+        overrides["robot_args"] = {**base.robot_args, **dict(args.robot_args)}
+    if args.packages:
+        overrides["packages"] = {**base.packages, **dict(args.packages)}
+    if overrides.get("teleop"):
+        overrides.setdefault("localizer", base.localizer)
+    return configuration.replace_nested(base, overrides)
+
+
+def _cmd_run(args) -> int:
+    from duckiesim.run import run
+    from duckiesim.viz import RerunViz
+
+    config = _run_config(args)
+    driver = None
+    if config.teleop:
+        from duckiesim.teleop import KeyboardTeleop
+
+        driver = KeyboardTeleop()
+    viz = RerunViz(Path(args.rrd)) if args.rrd else RerunViz(spawn=True) if args.spawn else None
+    try:
+        result = run(config, Path(args.out) if args.out else None, viz, progress=not args.no_progress,
+                     driver=driver, realtime=config.teleop)
+    finally:
+        if driver is not None:
+            driver.close()
+    _print_summary(result)
+    if result.interrupted:
+        where = f"; the files of the part that ran are in {result.out}" if result.out else ""
+        print(f"duckiesim: interrupted at {result.metrics['sim_seconds']:.2f} s simulated{where}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
+
+
+def _print_summary(result) -> None:
+    metrics = result.metrics
+    parts = [f"{metrics['sim_seconds']:.1f} s simulated in {metrics['wall_seconds']:.1f} s "
+             f"({metrics['realtime_factor'] or 0:.0f}x realtime)"]
+    if "odometry_drift_m" in metrics:
+        parts.append(f"odometry drift {100 * metrics['odometry_drift_m']:.1f} cm")
+    if "ate_rmse_m" in metrics:
+        parts.append(f"ATE {100 * metrics['ate_rmse_m']:.2f} cm (max {100 * metrics['ate_max_m']:.2f} cm), "
+                     f"yaw RMSE {metrics['yaw_rmse_deg']:.2f} deg, NEES {metrics['nees_mean']:.2f}")
+    if result.out:
+        parts.append(f"results in {result.out}")
+    print("; ".join(parts), file=sys.stderr)
+
+
+def _cmd_bench(args) -> int:
+    from duckiesim.bench import run_bench
+
+    run_bench(Path(args.json) if args.json else None, quick=args.quick)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="duckiesim: %(message)s")
+    try:
+        args = _build_parser().parse_args(argv)
+        if args.verbose:
+            logging.getLogger("duckiesim").setLevel(logging.INFO)
+        handler = {"urdf": _cmd_urdf, "run": _cmd_run, "bench": _cmd_bench}[args.command]
+        return handler(args)
+    except DuckiesimError as error:
+        print(f"duckiesim: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("duckiesim: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,158 @@
+"""Typed configuration: frozen dataclasses built from YAML/CLI values, unknown keys rejected.
+
+``from_dict(RunConfig, data, source)`` checks every key and type and names the file and key in
+its error. ``to_dict`` gives the fully resolved configuration that a run writes beside its results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from duckiesim.errors import ConfigError
+
+LOCALIZERS = ("none", "ekf-icp", "ekf-icp-seed")
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    noise_stddev_per_rad: float = 0.0  # wheel-angle noise, rad per sqrt(rad) turned
+    slip: float = 0.0  # fractional radius error: left looks faster, right slower
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    wheel_acceleration: float = 10.0  # rad/s^2
+    encoders: EncoderConfig = field(default_factory=EncoderConfig)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    world: str = "default"
+    robot: str | None = None  # xacro path; None: the shipped mybot
+    robot_args: dict[str, str] = field(default_factory=dict)
+    packages: dict[str, str] = field(default_factory=dict)
+    map: str | None = None  # ROS map yaml; None: the world's shipped map
+    trajectory: str = "figure8"
+    teleop: bool = False
+    duration: float = 60.0
+    seed: int = 0
+    start: tuple[float, float, float] | None = None
+    initial_pose: tuple[float, float, float] | None = None
+    localizer: str = "none"
+    save_scans: bool = False
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+
+    def __post_init__(self):
+        if self.duration <= 0:
+            raise ConfigError(f"duration must be positive, not {self.duration:g}")
+        if self.localizer not in LOCALIZERS:
+            raise ConfigError(f"localizer must be one of {', '.join(LOCALIZERS)}, not {self.localizer!r}")
+        if self.simulation.wheel_acceleration <= 0:
+            raise ConfigError("simulation.wheel_acceleration must be positive")
+        if self.simulation.encoders.noise_stddev_per_rad < 0:
+            raise ConfigError("simulation.encoders.noise_stddev_per_rad must not be negative")
+
+
+def _convert(value, annotation, where: str):
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return _convert(value, option, where)
+            except ConfigError as error:
+                errors.append(str(error))
+        raise ConfigError(errors[0])
+    if dataclasses.is_dataclass(annotation):
+        return from_dict(annotation, value, where)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {value!r}")
+        return tuple(_convert(v, a, where) for v, a in zip(value, args))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return {str(k): str(v) for k, v in value.items()}
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config annotation {annotation!r}")
+
+
+def from_dict(cls, data, source: str):
+    """Build dataclass ``cls`` from a mapping; every key must be a field of ``cls``."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise ConfigError(f"{source}: unknown key '{key}' (known: {', '.join(sorted(names))})")
+    values = {key: _convert(value, hints[key], f"{source}: {key}") for key, value in data.items()}
+    try:
+        return cls(**values)
+    except ConfigError as error:
+        raise ConfigError(f"{source}: {error}") from None
+
+
+def load_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"{path}: file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML: {str(error).splitlines()[0]}") from None
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data or {}
+
+
+def to_dict(config) -> dict:
+    """Plain YAML-able dict (tuples become lists)."""
+
+    def plain(value):
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, (tuple, list)):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+
+    return plain(config)
+
+
+def replace_nested(config, overrides: dict):
+    """Apply overrides (already typed) to a config; nested dataclasses merge key by key."""
+    changes = {}
+    for key, value in overrides.items():
+        current = getattr(config, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[key] = replace_nested(current, value)
+        else:
+            changes[key] = value
+    return dataclasses.replace(config, **changes)

@@ -1,0 +1,156 @@
+"""Occupancy mapping from laser scans at known poses (log-odds, inverse sensor model), and map
+quality against the true geometry.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from duckiesim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+class OccupancyMapper:
+    """Log-odds occupancy grid over fixed bounds (x_min, y_min, x_max, y_max) in ``map``.
+
+    Per beam: the cells it crosses before its return are observed free, the cell of the return
+    occupied. Beams with no return (+inf or >= range_max) clear up to ``clearing_range``
+    (default: range_max) and mark nothing; NaN and below-range_min (-inf) beams are skipped.
+    Within one scan each cell gets at most one update (as OctoMap does), and a cell that is any
+    beam's return is not also cleared by that scan, so grazing beams do not erase walls.
+    """
+
+    def __init__(self, resolution: float, bounds, *, l_occ: float = 0.85, l_free: float = -0.4,
+                 l_min: float = -2.0, l_max: float = 3.5, clearing_range: float | None = None):
+        if not resolution > 0:
+            raise ValueError(f"resolution must be > 0, got {resolution}")
+        if not (l_occ > 0 > l_free and l_min < 0 < l_max):
+            raise ValueError("need l_occ > 0 > l_free and l_min < 0 < l_max")
+        self.resolution = float(resolution)
+        self.x_min, self.y_min, x_max, y_max = (float(v) for v in bounds)
+        self.width = max(1, int(math.ceil((x_max - self.x_min) / resolution - 1e-9)))
+        self.height = max(1, int(math.ceil((y_max - self.y_min) / resolution - 1e-9)))
+        self.l_occ, self.l_free, self.l_min, self.l_max = l_occ, l_free, l_min, l_max
+        self.clearing_range = clearing_range
+        self.log_odds = np.zeros((self.height, self.width), dtype=np.float32)
+        self._is_hit = np.zeros(self.height * self.width, dtype=bool)  # scratch, all False between scans
+
+    def integrate(self, map_T_laser, ranges, angles, range_max: float, range_min: float = 0.0) -> None:
+        """Add one scan taken at ``map_T_laser`` (x, y, yaw)."""
+        ranges = np.asarray(ranges, dtype=np.float64)
+        angles = np.asarray(angles, dtype=np.float64)
+        x, y, yaw = (float(v) for v in map_T_laser)
+        # 1. Classify beams: returns, no-return (clearing only), skipped.
+        valid = ~np.isnan(ranges) & (ranges >= range_min)
+        returned = valid & (ranges < range_max)
+        clear_to = range_max if self.clearing_range is None else min(self.clearing_range, range_max)
+        length = np.where(returned, ranges, clear_to)[valid] / self.resolution  # in cells
+        theta = yaw + angles[valid]
+        du, dv = np.cos(theta), np.sin(theta)
+        u0, v0 = (x - self.x_min) / self.resolution, (y - self.y_min) / self.resolution
+
+        # 2. Return cells (returns outside the bounds are dropped).
+        hit_beams = returned[valid]
+        hit_u = np.floor(u0 + length[hit_beams] * du[hit_beams]).astype(np.int64)
+        hit_v = np.floor(v0 + length[hit_beams] * dv[hit_beams]).astype(np.int64)
+        inside = (hit_u >= 0) & (hit_u < self.width) & (hit_v >= 0) & (hit_v < self.height)
+        hit_cells = hit_v[inside] * self.width + hit_u[inside]
+
+        # 3. Free cells: samples every half cell along each beam, clipped to the grid box first so
+        # that no sample needs a bounds check; ragged per-beam samples flattened into one array.
+        step = 0.5
+        t_in, t_out = self._clip_to_box(u0, v0, du, dv, length)
+        k_in = np.ceil(t_in / step).astype(np.int64)
+        counts = np.maximum(np.ceil(t_out / step).astype(np.int64) - k_in, 0)
+        # np.repeat of per-beam values is several times cheaper than gathering them per sample.
+        first = np.repeat((np.cumsum(counts) - counts - k_in).astype(np.int32), counts)
+        t = (np.arange(first.size, dtype=np.int32) - first).astype(np.float32) * np.float32(step)
+        # Inside the box u, v >= 0 (up to rounding toward 0), so truncation is floor.
+        su = (np.float32(u0) + t * np.repeat(du.astype(np.float32), counts)).astype(np.intp)
+        sv = (np.float32(v0) + t * np.repeat(dv.astype(np.float32), counts)).astype(np.intp)
+        np.minimum(su, self.width - 1, out=su)  # float32 rounding at the far edge
+        np.minimum(sv, self.height - 1, out=sv)
+        free_cells = sv * self.width + su
+        # Consecutive samples of a beam mostly share a cell: dropping repeats halves the
+        # random-access work below.
+        keep = np.ones(free_cells.size, dtype=bool)
+        np.not_equal(free_cells[1:], free_cells[:-1], out=keep[1:])
+        free_cells = free_cells[keep]
+
+        # 4. Update. Fancy assignment with repeated indices writes each cell once: one update per
+        # cell per scan however many samples or beams fell in it. Return cells are then set from
+        # their value before this scan, so a beam passing through another's return cell (or its
+        # own) does not clear it.
+        cells = self.log_odds.reshape(-1)
+        before = cells[hit_cells]
+        cells[free_cells] = np.maximum(cells[free_cells] + np.float32(self.l_free), self.l_min)
+        cells[hit_cells] = np.minimum(before + np.float32(self.l_occ), self.l_max)
+
+    def _clip_to_box(self, u0, v0, du, dv, length):
+        """Per beam, the [t_in, t_out) part of [0, length) inside the grid box (in cells)."""
+        t_in = np.zeros_like(length)
+        t_out = length.copy()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for start, direction, size in ((u0, du, self.width), (v0, dv, self.height)):
+                lo, hi = (0.0 - start) / direction, (size - start) / direction
+                near, far = np.minimum(lo, hi), np.maximum(lo, hi)
+                parallel = direction == 0
+                inside = 0.0 <= start < size
+                near = np.where(parallel, -np.inf if inside else np.inf, near)
+                far = np.where(parallel, np.inf if inside else -np.inf, far)
+                t_in = np.maximum(t_in, near)
+                t_out = np.minimum(t_out, far)
+        # Stay a hair inside the far edge so the last sample cannot land on u == width.
+        return t_in, np.minimum(t_out, length) - 1e-6
+
+    def probability(self) -> np.ndarray:
+        """(H, W) occupancy probability, 0.5 where never observed."""
+        return 1.0 / (1.0 + np.exp(-self.log_odds.astype(np.float64)))
+
+    def to_grid(self, occupied_above: float = 0.65, free_below: float = 0.196) -> OccupancyGrid:
+        """Trinary grid: 100 where p > occupied_above, 0 where p < free_below, else -1."""
+        occupancy = np.where(self.log_odds > _logit(occupied_above), OCCUPIED,
+                             np.where(self.log_odds < _logit(free_below), FREE, UNKNOWN))
+        return OccupancyGrid(occupancy=occupancy.astype(np.int8), resolution=self.resolution,
+                             origin=(self.x_min, self.y_min, 0.0))
+
+
+def map_quality(grid: OccupancyGrid, true_surface_points, seen_surface_points=None, *,
+                tolerance_m: float | None = None) -> dict:
+    """How well a grid's occupied cells match the true obstacle surfaces.
+
+    ``true_surface_points`` (M, 2): the true outlines sampled densely (a few mm apart;
+    ``maps.sample_surface_points``). ``seen_surface_points`` (K, 2): those of them the path could
+    see (default: all). Tolerance, default resolution * (1 + sqrt(2)/2): a true surface point
+    inside an occupied cell is within res * sqrt(2)/2 of its centre; one more cell is allowed.
+    Returns the share of occupied cells whose centre is within tolerance of the true surface
+    (``occupied_on_surface``, a precision) and the share of seen surface points that have an
+    occupied cell centre within tolerance (``surface_covered``, a recall), with the counts.
+    """
+    tolerance = grid.resolution * (1.0 + math.sqrt(2.0) / 2.0) if tolerance_m is None else tolerance_m
+    truth = np.asarray(true_surface_points, dtype=float).reshape(-1, 2)
+    seen = truth if seen_surface_points is None else np.asarray(seen_surface_points, float).reshape(-1, 2)
+    rows, cols = np.nonzero(grid.occupied)
+    centres = grid.cell_to_world(rows, cols)
+    on_surface = covered = float("nan")
+    if len(centres) and len(truth):
+        distance, _ = cKDTree(truth).query(centres, distance_upper_bound=tolerance)
+        on_surface = float(np.mean(distance <= tolerance))
+    if len(seen):
+        covered = 0.0
+        if len(centres):
+            distance, _ = cKDTree(centres).query(seen, distance_upper_bound=tolerance)
+            covered = float(np.mean(distance <= tolerance))
+    return {
+        "occupied_on_surface": on_surface,
+        "surface_covered": covered,
+        "occupied_cells": int(len(centres)),
+        "surface_points": int(len(seen)),
+        "tolerance_m": tolerance,
+    }

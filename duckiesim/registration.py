@@ -1,0 +1,434 @@
+"""Scan-to-map registration of a planar laser scan: kiss-icp alignment, then point-to-line refinement.
+
+A scan (points in the ``laser`` frame) is registered against a known map given as a 2D point cloud
+in the ``map`` frame. The result is the ABSOLUTE pose ``map_T_laser`` with a covariance and an
+information matrix built from the scan's geometry and the noise model (never a hand-tuned scale),
+plus the numbers needed to judge it (inlier share, RMS residual, conditioning).
+
+Stages, each only as strong as needed:
+1. kiss-icp point-to-point alignment against a coarse (~1 m voxel) static map, only when the
+   predicted uncertainty is large, and (optionally) against a fine (~0.1 m voxel) one;
+2. a few vectorized point-to-line Gauss-Newton steps against the map points, whose line normals
+   were fitted once per map (PCA of the nearest map points);
+3. a closed-form covariance from the linearized point-to-line problem. The map's own surface error
+   is shared by every beam that lands on the same stretch of map, which the covariance accounts for
+   (a sandwich form, in the spirit of Censi's ICP covariance), so it is not overconfident when many
+   beams hit the same map points. Directions the scan does not constrain (a corridor's axis) get
+   zero information and a huge variance, and the estimate keeps the guess along them.
+
+``get_registration(config, map_points_xy)`` builds all per-map structures once; ``register`` is the
+per-scan call and never raises on bad data: it returns a failed result with a reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from kiss_icp.mapping import VoxelHashMap
+from kiss_icp.registration import Registration
+from scipy.spatial import cKDTree
+
+from duckiesim import se2
+from duckiesim.errors import ConfigError
+
+FINE_STAGE_MODES = ("always", "after-coarse", "never")
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Everything that tunes scan-to-map registration. Lengths in m, angles in rad."""
+
+    # --- kiss-icp stages (point-to-point, 3D with z = 0) ---
+    coarse_voxel_size_m: float = 1.0
+    coarse_max_correspondence_m: float = 1.0
+    coarse_kernel_m2: float = 0.1  # kiss-icp weight = k^2 / (k + r^2)^2, so k is in m^2
+    coarse_scan_voxel_m: float = 0.2  # scan downsampling for the coarse stage
+    coarse_map_voxel_m: float = 0.1  # map thinning before it fills the coarse voxels
+    fine_voxel_size_m: float = 0.1
+    fine_max_correspondence_m: float = 0.2
+    fine_kernel_m2: float = 0.01
+    fine_scan_voxel_m: float = 0.05
+    fine_stage: str = "after-coarse"  # "always" | "after-coarse" | "never"
+    max_points_per_voxel: int = 200
+    kiss_max_iterations: int = 50
+    kiss_convergence_criterion: float = 1e-4
+    # the coarse stage runs when guess_cov is None or the guess is at least this uncertain:
+    coarse_trigger_position_stddev_m: float = 0.05
+    coarse_trigger_yaw_stddev_rad: float = float(np.deg2rad(3.0))
+
+    # --- point-to-line Gauss-Newton refinement ---
+    refine_max_iterations: int = 10
+    refine_convergence_m: float = 1e-4  # stop when |dxy| + yaw_lever * |dyaw| is below this ...
+    refine_convergence_sigmas: float = 0.5  # ... or below this many of the estimate's stddevs
+    refine_initial_gate_m: float = 0.3  # correspondence gate of the first step; halves each step
+    normal_neighbors: int = 10  # map points in the PCA that fits each map point's line
+    normal_radius_m: float = 0.15  # ... and no farther than this
+    max_line_flatness: float = 0.2  # sqrt(lambda_min / lambda_max) of that PCA; above: no line
+    min_incidence_cos: float = 0.1  # drop beams that graze a surface more than this
+
+    # --- noise model ---
+    range_noise_stddev_m: float = 0.01  # the laser's range noise (1 sigma)
+    map_resolution_m: float = 0.02  # map point spacing or grid cell size
+    map_surface_stddev_m: float | None = None  # map surface position error; None: resolution/sqrt(12)
+    map_error_correlation_m: float = 0.0  # map error shared within cells of this size (0: per point)
+
+    # --- judging the result ---
+    inlier_gate_m: float = 0.1  # nearest map point at most this far ...
+    inlier_residual_sigmas: float = 4.0  # ... and point-to-line residual within this many sigma
+    min_points: int = 30
+    min_correspondences: int = 60
+    min_inlier_share: float = 0.5
+    max_rms_residual_m: float = 0.05
+
+    # --- conditioning / unconstrained directions ---
+    yaw_lever_m: float = 1.0  # yaw is compared with translation as arc length at this radius
+    max_constrained_stddev_m: float = 0.5  # a direction with a larger stddev is unconstrained
+    min_relative_information: float = 1e-5  # ... as is one with eigenvalue below this x the largest
+    # ... or with less than this x the information that the map normals' own noise would fake
+    # (a corridor on a noisy map: tilted normals seem to constrain the axis a little)
+    min_information_over_normal_noise: float = 10.0
+    unconstrained_variance: float = 1e6  # variance reported along unconstrained directions
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if field.name == "fine_stage":
+                if value not in FINE_STAGE_MODES:
+                    raise ConfigError(f"registration.fine_stage: {value!r} is not one of {FINE_STAGE_MODES}")
+            elif field.name == "map_surface_stddev_m":
+                if value is not None and not (np.isfinite(value) and value >= 0):
+                    raise ConfigError(f"registration.map_surface_stddev_m: {value!r} must be >= 0 or None")
+            elif field.name in ("map_error_correlation_m", "min_relative_information", "refine_convergence_sigmas"):
+                if not (np.isfinite(value) and value >= 0):
+                    raise ConfigError(f"registration.{field.name}: {value!r} must be >= 0")
+            elif field.name in ("min_inlier_share", "min_incidence_cos"):
+                if not (0.0 <= value <= 1.0):
+                    raise ConfigError(f"registration.{field.name}: {value!r} must be in [0, 1]")
+            elif not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"registration.{field.name}: {value!r} must be > 0")
+
+    @property
+    def map_surface_stddev(self) -> float:
+        """The map's surface-position error (1 sigma), from its resolution unless given."""
+        if self.map_surface_stddev_m is not None:
+            return self.map_surface_stddev_m
+        return self.map_resolution_m / np.sqrt(12.0)
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """One scan's registration. On failure, map_T_laser is the guess and information is zero."""
+
+    success: bool
+    reason: str  # "ok" or why it failed
+    map_T_laser: np.ndarray  # (3,) x, y, yaw
+    covariance: np.ndarray  # (3, 3), huge variance along unconstrained directions
+    information: np.ndarray  # (3, 3), zero along unconstrained directions
+    inlier_share: float  # inliers / valid points
+    rms_residual_m: float  # point-to-line RMS over the correspondences
+    num_correspondences: int
+    iterations: int  # point-to-line Gauss-Newton steps
+    inlier_mask: np.ndarray  # (N,) bool over the input points
+    weakest_eigenvalue: float  # of the information, yaw scaled to arc length (1/m^2)
+    condition_number: float  # largest / smallest eigenvalue of that information
+    num_unconstrained: int  # directions reported as unconstrained
+    used_coarse: bool = False
+    used_fine: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class _Linearization:
+    """The point-to-line problem linearized at the refined pose (yaw scaled by the lever)."""
+
+    map_T_laser: np.ndarray
+    iterations: int
+    use: np.ndarray  # (n,) correspondences used in the estimate
+    inlier: np.ndarray  # (n,) within the gates
+    residual: np.ndarray  # (n,) point-to-line residuals at the final pose
+    weighted_jacobian: np.ndarray  # (used, 3) rows J_i / sigma_i^2
+    range_variance: np.ndarray  # (used,) range noise variance projected on each normal
+    map_index: np.ndarray  # (used,) matched map point of each row
+    eigenvalues: np.ndarray  # of the information J^T W J
+    eigenvectors: np.ndarray
+    constrained: np.ndarray  # (3,) bool, per eigenvector
+    inverse: np.ndarray  # pseudo-inverse of the information on the constrained directions
+
+
+def get_registration(config: RegistrationConfig, map_points_xy: np.ndarray) -> ScanToMapRegistration:
+    """Build the scan-to-map registration for one map (the expensive per-map part runs here once)."""
+    return ScanToMapRegistration(config, map_points_xy)
+
+
+class ScanToMapRegistration:
+    """Registers scans against one static map. Build with ``get_registration``."""
+
+    def __init__(self, config: RegistrationConfig, map_points_xy: np.ndarray):
+        map_points = np.asarray(map_points_xy, dtype=float)
+        if map_points.ndim != 2 or map_points.shape[1] != 2:
+            raise ConfigError(f"registration: map points must be (N, 2), got {map_points.shape}")
+        map_points = map_points[np.isfinite(map_points).all(axis=1)]
+        if len(map_points) < config.normal_neighbors:
+            raise ConfigError(f"registration: the map has only {len(map_points)} valid points")
+        self.config = config
+        self.map_points = map_points
+        self._tree = cKDTree(map_points, balanced_tree=False)
+        self.map_normals, self.map_is_line, self._normal_variance = _fit_map_lines(self._tree, map_points, config)
+        # each map point's line as (nx, ny, n . q): residual = n . p - n . q
+        self._map_lines = np.column_stack([self.map_normals, np.einsum("ij,ij->i", self.map_normals, map_points)])
+        self._sigma_range2 = config.range_noise_stddev_m ** 2
+        self._sigma_map2 = config.map_surface_stddev ** 2 + 1e-12
+        self._residual_gate2 = config.inlier_residual_sigmas ** 2
+        self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
+        self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
+        self._coarse_map = _voxel_map(
+            _voxel_down_sample(map_points, config.coarse_map_voxel_m), config.coarse_voxel_size_m, config
+        )
+        self._fine_map = _voxel_map(map_points, config.fine_voxel_size_m, config)
+        self._kiss = Registration(
+            max_num_iterations=config.kiss_max_iterations,
+            convergence_criterion=config.kiss_convergence_criterion,
+            max_num_threads=1,
+        )
+
+    def register(self, points_laser: np.ndarray, map_T_laser_guess, guess_cov=None) -> RegistrationResult:
+        """Register one scan (N, 2) in the laser frame, starting from map_T_laser_guess (3,)."""
+        config = self.config
+        points_laser = np.asarray(points_laser, dtype=float).reshape(-1, 2)
+        guess = np.asarray(map_T_laser_guess, dtype=float)
+        # 1. keep only valid points
+        valid = np.isfinite(points_laser).all(axis=1)
+        if not np.isfinite(guess).all():
+            return self._failed("the guess is not finite", guess, len(points_laser))
+        if valid.sum() < config.min_points:
+            return self._failed(f"only {int(valid.sum())} valid points (< {config.min_points})", guess, len(valid))
+        points = points_laser[valid]
+        # 2. kiss-icp point-to-point alignment: coarse only when the guess is uncertain, then fine
+        pose = guess
+        used_coarse = self._needs_coarse(guess_cov)
+        if used_coarse:
+            pose = self._align(points, pose, self._coarse_map, config.coarse_scan_voxel_m,
+                               config.coarse_max_correspondence_m, config.coarse_kernel_m2)
+        used_fine = config.fine_stage == "always" or (config.fine_stage == "after-coarse" and used_coarse)
+        if used_fine:
+            pose = self._align(points, pose, self._fine_map, config.fine_scan_voxel_m,
+                               config.fine_max_correspondence_m, config.fine_kernel_m2)
+        # 3. point-to-line Gauss-Newton refinement against the map's local lines
+        beam_range = np.maximum(np.hypot(points[:, 0], points[:, 1]), 1e-9)
+        gate = config.refine_initial_gate_m if used_coarse or used_fine else self._tracking_gate(beam_range, guess_cov)
+        fit = self._refine(points, beam_range, pose, gate)
+        # 4-5. judge it, and give the covariance and information of the geometry and noise
+        return self._judge(fit, guess, valid, used_coarse, used_fine)
+
+    # ------------------------------------------------------------------------------------------
+    def _needs_coarse(self, guess_cov) -> bool:
+        if guess_cov is None:
+            return True
+        cov = np.asarray(guess_cov, dtype=float)
+        if cov.shape != (3, 3) or not np.isfinite(cov).all():
+            return True
+        position_std = np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]).max(), 0.0))
+        yaw_std = np.sqrt(max(cov[2, 2], 0.0))
+        return bool(position_std > self.config.coarse_trigger_position_stddev_m
+                    or yaw_std > self.config.coarse_trigger_yaw_stddev_rad)
+
+    def _tracking_gate(self, beam_range, guess_cov) -> float:
+        """First correspondence gate from a tight guess: 3 sigma of where a typical point may land."""
+        cov = np.asarray(guess_cov, dtype=float)
+        position_std = np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]).max(), 0.0))
+        typical_range = float(np.mean(beam_range))
+        spread = 3.0 * (position_std + np.sqrt(max(cov[2, 2], 0.0)) * typical_range)
+        return float(np.clip(spread, self.config.inlier_gate_m, self.config.refine_initial_gate_m))
+
+    def _align(self, points, map_T_laser, voxel_map, scan_voxel, max_distance, kernel) -> np.ndarray:
+        points = _voxel_down_sample(points, scan_voxel)
+        points_xyz = np.column_stack([points, np.zeros(len(points))])
+        matrix = self._kiss.align_points_to_map(points_xyz, voxel_map, se2.to_matrix4(map_T_laser),
+                                                max_distance, kernel)
+        return se2.from_matrix(matrix)
+
+    def _refine(self, points_laser, beam_range, map_T_laser, gate) -> _Linearization:
+        """Point-to-line Gauss-Newton from map_T_laser; the gate (m) halves each step down to the
+        inlier gate. Returns the last step's linearization, which judging and covariance use."""
+        config = self.config
+        lever = config.yaw_lever_m
+        last_index = len(self.map_points) - 1
+        pose = np.array(map_T_laser, dtype=float)
+        last_step = np.inf
+        for iteration in range(1, config.refine_max_iterations + 1):
+            # the residual gate (and the convergence test) start once the gate is down to the
+            # inlier gate and the last step was within the residual gate: earlier, they would drop
+            # the far points that carry the correction
+            final = gate <= config.inlier_gate_m and last_step < self._residual_gate_m
+            gate = max(gate, config.inlier_gate_m)
+            # one nearest-neighbour query per step; each map point carries its fitted line
+            points_map = se2.transform_points(pose, points_laser)
+            distance, index = self._tree.query(points_map, distance_upper_bound=gate)
+            matched = distance <= gate
+            index = np.minimum(index, last_index)
+            nx, ny, line_offset = self._map_lines[index].T
+            offset_x, offset_y = points_map[:, 0] - pose[0], points_map[:, 1] - pose[1]
+            residual = nx * points_map[:, 0] + ny * points_map[:, 1] - line_offset
+            incidence = np.abs(nx * offset_x + ny * offset_y) / beam_range
+            sigma2 = self._sigma_range2 * incidence * incidence + self._sigma_map2
+            is_line = self.map_is_line[index]
+            inlier = matched
+            if final:  # gate the residuals too once the pose is close
+                inlier = matched & (~is_line | (residual * residual <= self._residual_gate2 * sigma2))
+            use = inlier & is_line & (incidence >= config.min_incidence_cos)
+            # J = d residual / d (x, y, yaw * lever)
+            jacobian = np.column_stack([nx, ny, (ny * offset_x - nx * offset_y) / lever])
+            weight = np.where(use, 1.0 / sigma2, 0.0)
+            weighted = jacobian * weight[:, None]
+            information = weighted.T @ jacobian
+            # the information that tilting each normal by its own noise would fake: J with the tangent
+            tangent_jacobian = np.column_stack([ny, -nx, (-nx * offset_x - ny * offset_y) / lever])
+            fake = (tangent_jacobian * (weight * self._normal_variance[index])[:, None]).T @ tangent_jacobian
+            eigenvalues, eigenvectors, constrained = self._constrained_directions(information, fake)
+            basis = eigenvectors[:, constrained]
+            inverse = (basis / eigenvalues[constrained]) @ basis.T  # pseudo-inverse on the constrained part
+            step = -inverse @ (weighted.T @ residual)
+            pose = np.array([pose[0] + step[0], pose[1] + step[1], se2.wrap_angle(pose[2] + step[2] / lever)])
+            last_step = np.hypot(step[0], step[1]) + abs(step[2])
+            if final and last_step < max(config.refine_convergence_m, config.refine_convergence_sigmas
+                                         * np.sqrt(1.0 / eigenvalues[constrained][0])):
+                break
+            gate *= 0.5
+        return _Linearization(
+            map_T_laser=pose, iterations=iteration, use=use, inlier=inlier,
+            residual=residual + jacobian @ step,  # linearized at the final pose
+            weighted_jacobian=weighted[use], range_variance=self._sigma_range2 * incidence[use] ** 2,
+            map_index=index[use], eigenvalues=eigenvalues, eigenvectors=eigenvectors,
+            constrained=constrained, inverse=inverse)
+
+    def _constrained_directions(self, information, fake_information):
+        """Eigen-directions of the information, and which of them the scan really constrains."""
+        config = self.config
+        eigenvalues, eigenvectors = np.linalg.eigh(information)
+        largest = max(eigenvalues[-1], 0.0)
+        fake = np.einsum("ij,ik,kj->j", eigenvectors, fake_information, eigenvectors)
+        constrained = ((eigenvalues > 1.0 / config.max_constrained_stddev_m ** 2)
+                       & (eigenvalues > config.min_relative_information * largest)
+                       & (eigenvalues > config.min_information_over_normal_noise * fake))
+        return eigenvalues, eigenvectors, constrained
+
+    def _judge(self, fit: _Linearization, guess, valid, used_coarse, used_fine) -> RegistrationResult:
+        config = self.config
+        num = int(fit.use.sum())
+        inlier_mask = np.zeros(len(valid), dtype=bool)
+        inlier_mask[valid] = fit.inlier
+        inlier_share = int(fit.inlier.sum()) / max(int(valid.sum()), 1)
+        rms = float(np.sqrt(np.mean(fit.residual[fit.use] ** 2))) if num else float("inf")
+        weakest = float(max(fit.eigenvalues[0], 0.0))
+        condition = float(fit.eigenvalues[-1] / weakest) if weakest > 0 else float("inf")
+        common = dict(inlier_share=float(inlier_share), rms_residual_m=rms, num_correspondences=num,
+                      iterations=fit.iterations, inlier_mask=inlier_mask, weakest_eigenvalue=weakest,
+                      condition_number=condition, num_unconstrained=int(3 - fit.constrained.sum()),
+                      used_coarse=used_coarse, used_fine=used_fine)
+        if num < config.min_correspondences:
+            reason = f"only {num} correspondences (< {config.min_correspondences})"
+        elif inlier_share < config.min_inlier_share:
+            reason = f"inlier share {inlier_share:.2f} < {config.min_inlier_share:.2f}"
+        elif rms > config.max_rms_residual_m:
+            reason = f"RMS residual {rms:.3f} m > {config.max_rms_residual_m:.3f} m"
+        elif not fit.constrained.any():
+            reason = "the scan constrains no direction"
+        else:
+            covariance, information, pose = self._covariance(fit, guess)
+            return RegistrationResult(success=True, reason="ok", map_T_laser=pose, covariance=covariance,
+                                      information=information, **common)
+        return self._failed(reason, guess, len(valid), **common)
+
+    def _covariance(self, fit: _Linearization, guess):
+        """Covariance, information and pose in (x, y, yaw) from the linearized point-to-line problem.
+
+        The estimate is x = -H^+ sum_i w_i J_i r_i, so its covariance is H^+ M H^+ with M the
+        covariance of sum_i w_i J_i r_i: each beam's own range noise, plus each map cell's surface
+        error, which is common to every beam matched into that cell.
+        """
+        config = self.config
+        weighted = fit.weighted_jacobian
+        meat = (weighted * fit.range_variance[:, None]).T @ weighted
+        if config.map_surface_stddev > 0:
+            _, group = np.unique(self._map_groups[fit.map_index], return_inverse=True)
+            summed = np.stack([np.bincount(group, weights=weighted[:, k]) for k in range(3)], axis=1)
+            meat += config.map_surface_stddev ** 2 * summed.T @ summed
+        covariance = fit.inverse @ meat @ fit.inverse
+        # information: the inverse of that covariance on the constrained directions, zero elsewhere
+        basis = fit.eigenvectors[:, fit.constrained]
+        weak = fit.eigenvectors[:, ~fit.constrained]
+        information = basis @ np.linalg.inv(basis.T @ covariance @ basis) @ basis.T
+        covariance = covariance + config.unconstrained_variance * weak @ weak.T
+        # along unconstrained directions the estimate keeps the guess
+        lever = config.yaw_lever_m
+        pose = fit.map_T_laser
+        delta = np.array([pose[0] - guess[0], pose[1] - guess[1], se2.wrap_angle(pose[2] - guess[2]) * lever])
+        delta -= weak @ (weak.T @ delta)
+        pose = np.array([guess[0] + delta[0], guess[1] + delta[1], se2.wrap_angle(guess[2] + delta[2] / lever)])
+        # yaw back from arc length to radians
+        scale = np.array([1.0, 1.0, 1.0 / lever])
+        covariance = covariance * np.outer(scale, scale)
+        information = information / np.outer(scale, scale)
+        return 0.5 * (covariance + covariance.T), 0.5 * (information + information.T), pose
+
+    def _failed(self, reason, guess, num_points, **fields) -> RegistrationResult:
+        defaults = dict(inlier_share=0.0, rms_residual_m=float("inf"), num_correspondences=0, iterations=0,
+                        inlier_mask=np.zeros(num_points, dtype=bool), weakest_eigenvalue=0.0,
+                        condition_number=float("inf"), num_unconstrained=3)
+        defaults.update(fields)
+        return RegistrationResult(
+            success=False, reason=reason, map_T_laser=np.array(guess, dtype=float),
+            covariance=np.eye(3) * self.config.unconstrained_variance, information=np.zeros((3, 3)),
+            **defaults)
+
+
+def _fit_map_lines(tree: cKDTree, map_points: np.ndarray, config: RegistrationConfig):
+    """Unit normal of the local line at every map point (PCA of its nearest map points), whether
+    the neighbourhood is line-like, and the variance of the normal's angle (rad^2)."""
+    k = min(config.normal_neighbors, len(map_points))
+    distance, index = tree.query(map_points, k=k, distance_upper_bound=config.normal_radius_m)
+    near = np.isfinite(distance)
+    neighbours = map_points[np.where(near, index, 0)]
+    count = near.sum(axis=1)
+    mean = (neighbours * near[..., None]).sum(axis=1) / count[:, None]
+    centred = (neighbours - mean[:, None, :]) * near[..., None]
+    sxx = (centred[..., 0] ** 2).sum(axis=1)
+    syy = (centred[..., 1] ** 2).sum(axis=1)
+    sxy = (centred[..., 0] * centred[..., 1]).sum(axis=1)
+    # closed-form 2x2 eigen-decomposition: the line direction is at angle theta
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    normals = np.column_stack([-np.sin(theta), np.cos(theta)])
+    half_trace = 0.5 * (sxx + syy)
+    spread = np.sqrt((0.5 * (sxx - syy)) ** 2 + sxy ** 2)
+    lambda_max, lambda_min = half_trace + spread, np.maximum(half_trace - spread, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        flatness = np.sqrt(lambda_min / lambda_max)
+    is_line = (count >= 3) & (lambda_max > 0) & (flatness <= config.max_line_flatness)
+    # variance of the fitted normal's angle: slope variance of a line fit to the neighbours
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normal_variance = np.where(is_line, lambda_min / np.maximum(count - 2, 1) / lambda_max, 0.0)
+    return normals, is_line, normal_variance
+
+
+def _error_groups(map_points: np.ndarray, cell_m: float) -> np.ndarray:
+    """Id of the cell whose map points share one surface error (each point its own when cell is 0)."""
+    if cell_m <= 0:
+        return np.arange(len(map_points))
+    keys = np.floor(map_points / cell_m).astype(np.int64)
+    _, group = np.unique(keys, axis=0, return_inverse=True)
+    return group.reshape(-1)
+
+
+def _voxel_down_sample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """The first point in each voxel."""
+    keys = np.floor(points / voxel_m).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def _voxel_map(points_xy: np.ndarray, voxel_size: float, config: RegistrationConfig) -> VoxelHashMap:
+    voxel_map = VoxelHashMap(voxel_size=voxel_size, max_distance=1e9,
+                             max_points_per_voxel=config.max_points_per_voxel)
+    voxel_map.add_points(np.column_stack([points_xy, np.zeros(len(points_xy))]))
+    return voxel_map

@@ -1,0 +1,92 @@
+"""``report.png``: the map with the true, estimated and odometry paths, the error over time with the
+filter's own 3-sigma bounds, and NEES with its chi-square bound."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from duckiesim import outputs, se2
+from duckiesim.metrics import NEES_BOUND_99, trajectory_errors
+
+
+def write_report(path: Path, setup, log) -> None:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stamps = np.array(log.stamps)
+    true = np.array(log.map_T_base)
+    odometry = np.array([se2.compose(setup.world.spawn_map_T_base, p) for p in log.odom_T_base])
+    has_estimate = bool(log.estimates)
+    figure = plt.figure(figsize=(13, 7.5), dpi=100)
+    grid = figure.add_gridspec(3, 2, width_ratios=[1.25, 1])
+    ax_map = figure.add_subplot(grid[:, 0])
+    for obstacle in setup.world.obstacles:
+        if obstacle.kind == "box":
+            ax_map.add_patch(plt.Polygon(obstacle.polygon(), color="0.55"))
+        else:
+            ax_map.add_patch(plt.Circle(obstacle.center_xy, obstacle.half_size_xy[0], color="0.55"))
+    map_points = getattr(setup.localizer, "map_points", None)
+    if map_points is not None:
+        ax_map.plot(map_points[:, 0], map_points[:, 1], ",", color="tab:blue", alpha=0.5)
+    ax_map.plot(true[:, 0], true[:, 1], "-", color="tab:green", lw=1.5, label="true")
+    ax_map.plot(odometry[:, 0], odometry[:, 1], "--", color="0.4", lw=1, label="odometry")
+    if has_estimate:
+        estimate = np.array(log.estimates)
+        ax_map.plot(estimate[:, 0], estimate[:, 1], "-", color="tab:red", lw=1, label="estimate")
+    ax_map.plot(*true[0, :2], "o", color="tab:green")
+    ax_map.set_aspect("equal")
+    ax_map.set_title(f"{setup.world.name}: {setup.config.trajectory}, localizer {setup.config.localizer}, "
+                     f"seed {setup.config.seed}")
+    ax_map.set_xlabel("x [m]")
+    ax_map.set_ylabel("y [m]")
+    ax_map.legend(loc="upper right")
+    ax_pos = figure.add_subplot(grid[0, 1])
+    ax_yaw = figure.add_subplot(grid[1, 1], sharex=ax_pos)
+    ax_nees = figure.add_subplot(grid[2, 1], sharex=ax_pos)
+    if has_estimate:
+        covariances = np.array(log.covariances)
+        errors = trajectory_errors(true, estimate, covariances)
+        delta = estimate[:, :2] - true[:, :2]
+        for axis, label, color in ((0, "x", "tab:blue"), (1, "y", "tab:orange")):
+            ax_pos.plot(stamps, 100 * delta[:, axis], color=color, lw=0.8, label=f"{label} error")
+            bound = 300 * np.sqrt(covariances[:, axis, axis])
+            ax_pos.fill_between(stamps, -bound, bound, color=color, alpha=0.15, label=f"{label} 3 sigma")
+        ax_pos.plot(stamps, 100 * errors.position_error_m, color="k", lw=0.8, label="|position error|")
+        ax_pos.set_ylim(-5 * max(1.0, np.percentile(100 * errors.position_error_m, 95)),
+                        5 * max(1.0, np.percentile(100 * errors.position_error_m, 95)))
+        ax_yaw.plot(stamps, np.degrees(errors.yaw_error_rad), color="tab:purple", lw=0.8, label="yaw error")
+        yaw_bound = 3 * np.degrees(np.sqrt(covariances[:, 2, 2]))
+        ax_yaw.fill_between(stamps, -yaw_bound, yaw_bound, color="tab:purple", alpha=0.15, label="3 sigma")
+        yaw_scale = 5 * max(0.2, np.percentile(np.abs(np.degrees(errors.yaw_error_rad)), 95))
+        ax_yaw.set_ylim(-yaw_scale, yaw_scale)
+        ax_nees.semilogy(stamps, np.maximum(errors.nees, 1e-3), color="tab:red", lw=0.6, label="NEES")
+        ax_nees.axhline(NEES_BOUND_99, color="k", ls="--", lw=1, label="chi2 99% (3 DoF)")
+        corrected = np.array(log.corrected, dtype=bool)
+        if (~corrected).any():
+            ax_nees.plot(stamps[~corrected], np.full((~corrected).sum(), 1e-3), "|", color="0.3",
+                         label="no correction")
+    else:
+        odom_error = odometry[:, :2] - true[:, :2]
+        ax_pos.plot(stamps, 100 * np.hypot(*odom_error.T), color="0.4", label="odometry position error")
+        yaw_error = se2.wrap_angle(odometry[:, 2] - true[:, 2])
+        ax_yaw.plot(stamps, np.degrees(yaw_error), color="0.4", label="odometry yaw error")
+        ax_nees.text(0.5, 0.5, "no localizer in this run", ha="center", va="center", transform=ax_nees.transAxes)
+    ax_pos.set_ylabel("position [cm]")
+    ax_yaw.set_ylabel("yaw [deg]")
+    ax_nees.set_ylabel("NEES")
+    ax_nees.set_xlabel("simulated time [s]")
+    for axis in (ax_pos, ax_yaw, ax_nees):
+        axis.grid(alpha=0.3)
+        if axis.get_legend_handles_labels()[0]:
+            axis.legend(loc="upper right", fontsize=7, ncol=3)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", metadata={"Software": None})
+    plt.close(figure)
+    outputs.atomic_write_bytes(path, buffer.getvalue())

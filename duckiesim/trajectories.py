@@ -1,0 +1,162 @@
+"""Scripted drivers: named trajectories and waypoint files, followed by pure pursuit.
+
+A driver turns (time, pose) into a cmd_vel (v, w). The scripted ones follow a polyline with a
+pure-pursuit controller on the true pose: they are a test harness, so the path driven must not
+depend on the localizer or on odometry noise. ``square`` and ``figure8`` are drawn relative to the
+start pose; ``explore`` and other routes come from the world's ``<world>.routes.yaml``, in the
+map frame. A waypoint file (YAML) has the same keys as one route (see ``Route``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import yaml
+
+from duckiesim import se2
+from duckiesim.errors import ConfigError
+
+NAMED = ("square", "figure8", "explore")
+
+
+class Driver(Protocol):
+    finished: bool
+
+    def command(self, t: float, map_T_base: np.ndarray) -> tuple[float, float]:
+        ...
+
+
+@dataclass(frozen=True)
+class Route:
+    """A waypoint route; ``frame: start`` makes waypoints relative to the start pose."""
+
+    waypoints: tuple[tuple[float, float], ...]
+    speed: float = 0.3
+    loop: bool = False
+    frame: str = "map"
+    lookahead: float = 0.4
+    max_turn_rate: float = 1.2
+
+    @staticmethod
+    def from_dict(data: dict, source: str) -> "Route":
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: a route must be a mapping with 'waypoints'")
+        known = {f.name for f in fields(Route)}
+        for key in data:
+            if key not in known:
+                raise ConfigError(f"{source}: unknown key '{key}' (known: {', '.join(sorted(known))})")
+        if "waypoints" not in data:
+            raise ConfigError(f"{source}: missing key 'waypoints'")
+        try:
+            waypoints = tuple((float(p[0]), float(p[1])) for p in data["waypoints"])
+            if any(len(p) != 2 for p in data["waypoints"]):
+                raise ValueError
+        except (TypeError, ValueError, IndexError):
+            raise ConfigError(f"{source}: 'waypoints' must be a list of [x, y] pairs") from None
+        if len(waypoints) < 2:
+            raise ConfigError(f"{source}: a route needs at least 2 waypoints")
+        route = Route(waypoints=waypoints, **{k: v for k, v in data.items() if k != "waypoints"})
+        if route.frame not in ("map", "start"):
+            raise ConfigError(f"{source}: 'frame' must be 'map' or 'start', not {route.frame!r}")
+        for name in ("speed", "lookahead", "max_turn_rate"):
+            value = getattr(route, name)
+            if not isinstance(value, (int, float)) or value <= 0:
+                raise ConfigError(f"{source}: '{name}' must be a positive number, not {value!r}")
+        return route
+
+
+def _densify(points: np.ndarray, spacing: float = 0.05) -> np.ndarray:
+    dense = [points[0]]
+    for a, b in zip(points[:-1], points[1:]):
+        count = max(1, int(math.ceil(np.linalg.norm(b - a) / spacing)))
+        dense.extend(a + (b - a) * (i / count) for i in range(1, count + 1))
+    return np.array(dense)
+
+
+def figure8_points(radius: float = 1.2) -> np.ndarray:
+    """Two circles tangent at the start, left loop then right loop, both leaving along +x."""
+    s = np.linspace(0.0, 2.0 * np.pi, 200, endpoint=False)
+    left = np.column_stack([radius * np.sin(s), radius * (1.0 - np.cos(s))])
+    right = np.column_stack([radius * np.sin(s), -radius * (1.0 - np.cos(s))])
+    return np.vstack([left, right, left[:1]])
+
+
+def square_points(side: float = 2.0) -> np.ndarray:
+    return np.array([[0.0, 0.0], [side, 0.0], [side, side], [0.0, side], [0.0, 0.0]])
+
+
+class PurePursuit:
+    """Follows a polyline at constant speed; turns in place when the target is behind it."""
+
+    def __init__(self, path_map: np.ndarray, route: Route):
+        self.path = _densify(np.asarray(path_map, dtype=float))
+        self.route = route
+        self.finished = False
+        self._index = 0
+        self._window = max(4, int(2.0 * route.lookahead / 0.05))
+
+    def command(self, t: float, map_T_base: np.ndarray) -> tuple[float, float]:
+        if self.finished:
+            return 0.0, 0.0
+        route, path = self.route, self.path
+        position = map_T_base[:2]
+        # Search the closest point only a little ahead of the last one: paths cross themselves.
+        ahead = (self._index + np.arange(self._window)) % len(path) if route.loop else \
+            np.arange(self._index, min(len(path), self._index + self._window))
+        self._index = int(ahead[np.argmin(np.linalg.norm(path[ahead] - position, axis=1))])
+        if not route.loop and self._index >= len(path) - 1 and np.linalg.norm(path[-1] - position) < 0.1:
+            self.finished = True
+            return 0.0, 0.0
+        target_index = self._index
+        for _ in range(len(path)):
+            if np.linalg.norm(path[target_index] - position) >= route.lookahead:
+                break
+            if not route.loop and target_index == len(path) - 1:
+                break
+            target_index = (target_index + 1) % len(path)
+        target_base = se2.transform_points(se2.inverse(map_T_base), path[target_index][None])[0]
+        distance = float(np.hypot(*target_base))
+        alpha = math.atan2(target_base[1], target_base[0])
+        if abs(alpha) > math.pi / 2:
+            return 0.0, math.copysign(route.max_turn_rate, alpha)
+        curvature = 2.0 * math.sin(alpha) / max(distance, 1e-6)
+        v = route.speed * max(0.2, math.cos(alpha))
+        if not route.loop and target_index == len(path) - 1:
+            v = min(v, max(0.05, distance))
+        w = float(np.clip(v * curvature, -route.max_turn_rate, route.max_turn_rate))
+        return v, w
+
+
+def load_route_file(path: Path) -> Route:
+    if not path.is_file():
+        raise ConfigError(f"{path}: waypoint file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML: {str(error).splitlines()[0]}") from None
+    return Route.from_dict(data, str(path))
+
+
+def make_driver(trajectory: str, start_map_T_base: np.ndarray, world_routes: dict, world_source: str) -> PurePursuit:
+    """A named trajectory, a route of the world, or a waypoint file's path."""
+    if trajectory == "square":
+        route, points = Route(waypoints=tuple(map(tuple, square_points())), loop=True, frame="start"), square_points()
+    elif trajectory == "figure8":
+        route, points = Route(waypoints=((0, 0), (1, 1)), loop=True, frame="start"), figure8_points()
+    elif trajectory in world_routes:
+        route = Route.from_dict(world_routes[trajectory], f"{world_source} routes: {trajectory}")
+        points = np.array(route.waypoints)
+    elif trajectory.endswith((".yaml", ".yml")) or Path(trajectory).exists():
+        route = load_route_file(Path(trajectory))
+        points = np.array(route.waypoints)
+    else:
+        known = sorted(set(NAMED[:2]) | set(world_routes))
+        raise ConfigError(f"unknown trajectory '{trajectory}' for world {world_source} "
+                          f"(known: {', '.join(known)}; or a waypoint .yaml file)")
+    if route.frame == "start":
+        points = se2.transform_points(start_map_T_base, points)
+    return PurePursuit(points, route)
