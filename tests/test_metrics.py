@@ -175,4 +175,5 @@ def test_tum_empty_missing_and_unwritable(tmp_path):
     with pytest.raises(TrajectoryFileError, match="cannot read"):
         read_tum(tmp_path / "missing.tum")
     with pytest.raises(TrajectoryFileError, match="cannot write"):
-        write_tum(tmp_path / "no" / "such" / "dir.tum", [0.0], [[0.0, 0.0, 0.0]])
+        (tmp_path / "a_file").write_text("x")
+        write_tum(tmp_path / "a_file" / "below_a_file.tum", [0.0], [[0.0, 0.0, 0.0]])
