@@ -29,6 +29,8 @@ class Lidar:
         self._geomid = np.zeros(spec.samples, dtype=np.int32)
         self._dist = np.zeros(spec.samples, dtype=np.float64)
         self._vec = np.zeros(spec.samples * 3, dtype=np.float64)
+        self._ranges = np.zeros(spec.samples, dtype=np.float64)
+        self._missed = np.zeros(spec.samples, dtype=bool)
 
     def true_ranges(self, data: mujoco.MjData, world_T_laser: np.ndarray) -> np.ndarray:
         """Noise-free distances along each beam (-1 where nothing is hit within range_max)."""
@@ -39,14 +41,22 @@ class Lidar:
         return self._dist
 
     def scan(self, data: mujoco.MjData, world_T_laser: np.ndarray) -> np.ndarray:
-        """One noisy scan (float32, inf/-inf as in the module docstring)."""
-        spec = self.spec
+        """One noisy scan (float32, inf/-inf as in the module docstring).
+
+        Written in place on preallocated buffers: this runs 40 times a simulated second.
+        """
+        spec, ranges = self.spec, self._ranges
         true = self.true_ranges(data, world_T_laser)
-        hit = true >= 0.0
-        ranges = true + self.rng.normal(spec.noise_mean, spec.noise_stddev, spec.samples) if spec.noise_stddev > 0 \
-            else true + spec.noise_mean
+        np.less(true, 0.0, out=self._missed)
+        self.rng.standard_normal(out=ranges)
+        ranges *= spec.noise_stddev
+        ranges += true
+        ranges += spec.noise_mean
         if spec.range_resolution > 0:
-            ranges = np.round(ranges / spec.range_resolution) * spec.range_resolution
-        ranges = np.where(hit & (ranges <= spec.range_max), ranges, np.inf)
-        ranges = np.where(hit & (ranges < spec.range_min), -np.inf, ranges)
+            ranges /= spec.range_resolution
+            np.round(ranges, out=ranges)
+            ranges *= spec.range_resolution
+        np.copyto(ranges, np.inf, where=self._missed)
+        np.copyto(ranges, np.inf, where=ranges > spec.range_max)
+        np.copyto(ranges, -np.inf, where=ranges < spec.range_min)
         return ranges.astype(np.float32)

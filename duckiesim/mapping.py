@@ -39,7 +39,7 @@ class OccupancyMapper:
         self.l_occ, self.l_free, self.l_min, self.l_max = l_occ, l_free, l_min, l_max
         self.clearing_range = clearing_range
         self.log_odds = np.zeros((self.height, self.width), dtype=np.float32)
-        self._is_hit = np.zeros(self.height * self.width, dtype=bool)  # scratch, all False between scans
+        self._ramp = np.zeros(0)  # 0, 1, 2, ... reused by every scan
 
     def integrate(self, map_T_laser, ranges, angles, range_max: float, range_min: float = 0.0) -> None:
         """Add one scan taken at ``map_T_laser`` (x, y, yaw)."""
@@ -56,32 +56,30 @@ class OccupancyMapper:
         u0, v0 = (x - self.x_min) / self.resolution, (y - self.y_min) / self.resolution
 
         # 2. Return cells (returns outside the bounds are dropped).
+        # The end point is nudged along the beam so that a return exactly on a cell boundary
+        # lands in the cell behind the surface, not in the free cell before it.
         hit_beams = returned[valid]
-        hit_u = np.floor(u0 + length[hit_beams] * du[hit_beams]).astype(np.int64)
-        hit_v = np.floor(v0 + length[hit_beams] * dv[hit_beams]).astype(np.int64)
+        reach = length[hit_beams] + 1e-6
+        hit_u = np.floor(u0 + reach * du[hit_beams]).astype(np.int64)
+        hit_v = np.floor(v0 + reach * dv[hit_beams]).astype(np.int64)
         inside = (hit_u >= 0) & (hit_u < self.width) & (hit_v >= 0) & (hit_v < self.height)
         hit_cells = hit_v[inside] * self.width + hit_u[inside]
 
-        # 3. Free cells: samples every half cell along each beam, clipped to the grid box first so
-        # that no sample needs a bounds check; ragged per-beam samples flattened into one array.
-        step = 0.5
+        # 3. Cells each beam crosses, exactly: the cell where it enters the grid box, plus the
+        # cell entered at each crossing of a vertical and of a horizontal grid line.
         t_in, t_out = self._clip_to_box(u0, v0, du, dv, length)
-        k_in = np.ceil(t_in / step).astype(np.int64)
-        counts = np.maximum(np.ceil(t_out / step).astype(np.int64) - k_in, 0)
-        # np.repeat of per-beam values is several times cheaper than gathering them per sample.
-        first = np.repeat((np.cumsum(counts) - counts - k_in).astype(np.int32), counts)
-        t = (np.arange(first.size, dtype=np.int32) - first).astype(np.float32) * np.float32(step)
-        # Inside the box u, v >= 0 (up to rounding toward 0), so truncation is floor.
-        su = (np.float32(u0) + t * np.repeat(du.astype(np.float32), counts)).astype(np.intp)
-        sv = (np.float32(v0) + t * np.repeat(dv.astype(np.float32), counts)).astype(np.intp)
-        np.minimum(su, self.width - 1, out=su)  # float32 rounding at the far edge
-        np.minimum(sv, self.height - 1, out=sv)
-        free_cells = sv * self.width + su
-        # Consecutive samples of a beam mostly share a cell: dropping repeats halves the
-        # random-access work below.
-        keep = np.ones(free_cells.size, dtype=bool)
-        np.not_equal(free_cells[1:], free_cells[:-1], out=keep[1:])
-        free_cells = free_cells[keep]
+        inside = t_out > t_in
+        # Clipped to the box so that float rounding at its edges cannot index outside it.
+        u_in = np.clip(u0 + t_in[inside] * du[inside], 0.0, self.width)
+        v_in = np.clip(v0 + t_in[inside] * dv[inside], 0.0, self.height)
+        u_out = np.clip(u0 + t_out[inside] * du[inside], 0.0, self.width)
+        v_out = np.clip(v0 + t_out[inside] * dv[inside], 0.0, self.height)
+        start_cells = (np.minimum(v_in.astype(np.intp), self.height - 1) * self.width
+                       + np.minimum(u_in.astype(np.intp), self.width - 1))
+        free_cells = np.concatenate([
+            start_cells,
+            self._crossed_cells(u_in, u_out, v_in, v_out, 1, self.width, self.height),
+            self._crossed_cells(v_in, v_out, u_in, u_out, self.width, 1, self.width)])
 
         # 4. Update. Fancy assignment with repeated indices writes each cell once: one update per
         # cell per scan however many samples or beams fell in it. Return cells are then set from
@@ -91,6 +89,41 @@ class OccupancyMapper:
         before = cells[hit_cells]
         cells[free_cells] = np.maximum(cells[free_cells] + np.float32(self.l_free), self.l_min)
         cells[hit_cells] = np.minimum(before + np.float32(self.l_occ), self.l_max)
+
+    def _crossed_cells(self, a_in, a_out, b_in, b_out, a_stride, b_stride, b_size):
+        """Linear indices of the cells entered where each beam crosses an integer line of
+        coordinate a (u: vertical lines, v: horizontal ones) strictly between a_in and a_out; all
+        beams flattened into one array. Order along a beam does not matter to the update."""
+        # Forward, lines a_in < j < a_out; backward, a_out < j <= a_in (a beam starting on a line
+        # and going backward enters the cell below it at once; one ending on a line does not).
+        forward = a_out > a_in
+        first = np.where(forward, np.floor(a_in), np.floor(a_out)) + 1.0
+        last = np.where(forward, np.ceil(a_out) - 1.0, np.floor(a_in))
+        counts = np.maximum(last - first + 1.0, 0.0).astype(np.intp)
+        total = int(counts.sum())
+        if self._ramp.size < total:
+            self._ramp = np.arange(max(total, 2 * self._ramp.size), dtype=np.float64)
+        ramp = self._ramp[:total]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = np.where(counts > 0, (b_out - b_in) / (a_out - a_in), 0.0)
+        # Crossing number i of the flat array is line j = ramp[i] + base of its beam; the cell it
+        # enters has a index j going forward, j - 1 going backward, and b index floor(b) where b
+        # grows, ceil(b) - 1 where it shrinks (they differ only when the crossing is a corner).
+        # With s = -1 where b shrinks: ceil(b) - 1 = s * (floor(s * b) + 1).
+        base = first - (np.cumsum(counts) - counts)
+        entered = (ramp + np.repeat(base - ~forward, counts)).astype(np.intp)
+        sign = np.where(slope * np.where(forward, 1.0, -1.0) < 0, -1.0, 1.0)
+        b = (np.repeat(sign * (b_in + (base - a_in) * slope), counts)
+             + ramp * np.repeat(sign * slope, counts))
+        np.floor(b, out=b)
+        b += np.repeat(sign < 0, counts)
+        b *= np.repeat(sign, counts)
+        b_cell = b.astype(np.intp)
+        np.clip(b_cell, 0, b_size - 1, out=b_cell)  # b is in [0, b_size] up to rounding
+        entered *= a_stride
+        b_cell *= b_stride
+        entered += b_cell
+        return entered
 
     def _clip_to_box(self, u0, v0, du, dv, length):
         """Per beam, the [t_in, t_out) part of [0, length) inside the grid box (in cells)."""
@@ -106,8 +139,7 @@ class OccupancyMapper:
                 far = np.where(parallel, np.inf if inside else -np.inf, far)
                 t_in = np.maximum(t_in, near)
                 t_out = np.minimum(t_out, far)
-        # Stay a hair inside the far edge so the last sample cannot land on u == width.
-        return t_in, np.minimum(t_out, length) - 1e-6
+        return t_in, np.minimum(t_out, length)
 
     def probability(self) -> np.ndarray:
         """(H, W) occupancy probability, 0.5 where never observed."""

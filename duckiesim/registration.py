@@ -50,7 +50,9 @@ class RegistrationConfig:
     fine_max_correspondence_m: float = 0.2
     fine_kernel_m2: float = 0.01
     fine_scan_voxel_m: float = 0.05
-    fine_stage: str = "after-coarse"  # "always" | "after-coarse" | "never"
+    # GN converges from the coarse result on its own (measured: 100% from 0.3 m / 15 deg), and the
+    # fine stage costs ~2 ms a scan, so it is off unless asked for
+    fine_stage: str = "never"  # "always" | "after-coarse" | "never"
     max_points_per_voxel: int = 200
     kiss_max_iterations: int = 50
     kiss_convergence_criterion: float = 1e-4
@@ -63,9 +65,11 @@ class RegistrationConfig:
     refine_convergence_m: float = 1e-4  # stop when |dxy| + yaw_lever * |dyaw| is below this ...
     refine_convergence_sigmas: float = 0.5  # ... or below this many of the estimate's stddevs
     refine_initial_gate_m: float = 0.3  # correspondence gate of the first step; halves each step
+    refine_early_stride: int = 3  # steps before the last ones use every this many beams
     normal_neighbors: int = 10  # map points in the PCA that fits each map point's line
     normal_radius_m: float = 0.15  # ... and no farther than this
     max_line_flatness: float = 0.2  # sqrt(lambda_min / lambda_max) of that PCA; above: no line
+    smooth_map_surface: bool = True  # fit a local parabola to the map points (else: trust each point)
     min_incidence_cos: float = 0.1  # drop beams that graze a surface more than this
 
     # --- noise model ---
@@ -94,7 +98,13 @@ class RegistrationConfig:
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            if field.name == "fine_stage":
+            if field.type in ("bool", bool):
+                if not isinstance(value, bool):
+                    raise ConfigError(f"registration.{field.name}: {value!r} must be true or false")
+            elif field.type in ("int", int):
+                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                    raise ConfigError(f"registration.{field.name}: {value!r} must be an integer >= 1")
+            elif field.name == "fine_stage":
                 if value not in FINE_STAGE_MODES:
                     raise ConfigError(f"registration.fine_stage: {value!r} is not one of {FINE_STAGE_MODES}")
             elif field.name == "map_surface_stddev_m":
@@ -147,7 +157,9 @@ class _Linearization:
     use: np.ndarray  # (n,) correspondences used in the estimate
     inlier: np.ndarray  # (n,) within the gates
     residual: np.ndarray  # (n,) point-to-line residuals at the final pose
+    jacobian_used: np.ndarray  # (used, 3) rows J_i
     weighted_jacobian: np.ndarray  # (used, 3) rows J_i / sigma_i^2
+    gradient: np.ndarray  # (3,) J^T W r
     range_variance: np.ndarray  # (used,) range noise variance projected on each normal
     map_index: np.ndarray  # (used,) matched map point of each row
     eigenvalues: np.ndarray  # of the information J^T W J
@@ -174,18 +186,24 @@ class ScanToMapRegistration:
         self.config = config
         self.map_points = map_points
         self._tree = cKDTree(map_points, balanced_tree=False)
-        self.map_normals, self.map_is_line, self._normal_variance = _fit_map_lines(self._tree, map_points, config)
+        self._surface = surface = _fit_map_surface(self._tree, map_points, config)
+        self.map_normals, self.map_is_line = surface.normal, surface.is_line
+        self._normal_variance = surface.normal_variance
         # each map point's line as (nx, ny, n . q): residual = n . p - n . q
-        self._map_lines = np.column_stack([self.map_normals, np.einsum("ij,ij->i", self.map_normals, map_points)])
+        self._map_lines = np.column_stack([surface.normal, np.einsum("ij,ij->i", surface.normal, surface.point)])
         self._sigma_range2 = config.range_noise_stddev_m ** 2
-        self._sigma_map2 = config.map_surface_stddev ** 2 + 1e-12
+        # variance of each surface point's offset: the map samples' errors through the fit (all
+        # the same error when they share a correlation cell)
+        shared = config.map_error_correlation_m > 0
+        leverage2 = 1.0 if shared else (surface.leverage ** 2).sum(axis=1)
+        self._map_variance = config.map_surface_stddev ** 2 * leverage2 + 1e-12
         self._residual_gate2 = config.inlier_residual_sigmas ** 2
         self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
         self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
         self._coarse_map = _voxel_map(
             _voxel_down_sample(map_points, config.coarse_map_voxel_m), config.coarse_voxel_size_m, config
         )
-        self._fine_map = _voxel_map(map_points, config.fine_voxel_size_m, config)
+        self._fine_map = None if config.fine_stage == "never" else _voxel_map(map_points, config.fine_voxel_size_m, config)
         self._kiss = Registration(
             max_num_iterations=config.kiss_max_iterations,
             convergence_criterion=config.kiss_convergence_criterion,
@@ -216,8 +234,12 @@ class ScanToMapRegistration:
                                config.fine_max_correspondence_m, config.fine_kernel_m2)
         # 3. point-to-line Gauss-Newton refinement against the map's local lines
         beam_range = np.maximum(np.hypot(points[:, 0], points[:, 1]), 1e-9)
-        gate = config.refine_initial_gate_m if used_coarse or used_fine else self._tracking_gate(beam_range, guess_cov)
-        fit = self._refine(points, beam_range, pose, gate)
+        if used_coarse or used_fine:
+            gate, expected_error = config.refine_initial_gate_m, np.inf
+        else:
+            expected_error = self._expected_error(beam_range, guess_cov)
+            gate = float(np.clip(expected_error, config.inlier_gate_m, config.refine_initial_gate_m))
+        fit = self._refine(points, beam_range, pose, gate, expected_error)
         # 4-5. judge it, and give the covariance and information of the geometry and noise
         return self._judge(fit, guess, valid, used_coarse, used_fine)
 
@@ -233,13 +255,12 @@ class ScanToMapRegistration:
         return bool(position_std > self.config.coarse_trigger_position_stddev_m
                     or yaw_std > self.config.coarse_trigger_yaw_stddev_rad)
 
-    def _tracking_gate(self, beam_range, guess_cov) -> float:
-        """First correspondence gate from a tight guess: 3 sigma of where a typical point may land."""
+    @staticmethod
+    def _expected_error(beam_range, guess_cov) -> float:
+        """How far (3 sigma) a typical scan point may land from its true place, given the guess."""
         cov = np.asarray(guess_cov, dtype=float)
         position_std = np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]).max(), 0.0))
-        typical_range = float(np.mean(beam_range))
-        spread = 3.0 * (position_std + np.sqrt(max(cov[2, 2], 0.0)) * typical_range)
-        return float(np.clip(spread, self.config.inlier_gate_m, self.config.refine_initial_gate_m))
+        return float(3.0 * (position_std + np.sqrt(max(cov[2, 2], 0.0)) * np.mean(beam_range)))
 
     def _align(self, points, map_T_laser, voxel_map, scan_voxel, max_distance, kernel) -> np.ndarray:
         points = _voxel_down_sample(points, scan_voxel)
@@ -248,59 +269,72 @@ class ScanToMapRegistration:
                                                 max_distance, kernel)
         return se2.from_matrix(matrix)
 
-    def _refine(self, points_laser, beam_range, map_T_laser, gate) -> _Linearization:
+    def _refine(self, points_laser, beam_range, map_T_laser, gate, expected_error) -> _Linearization:
         """Point-to-line Gauss-Newton from map_T_laser; the gate (m) halves each step down to the
-        inlier gate. Returns the last step's linearization, which judging and covariance use."""
+        inlier gate; expected_error (m) is how far points may be off at the start. Returns the
+        last step's linearization, which judging and covariance use."""
         config = self.config
-        lever = config.yaw_lever_m
-        last_index = len(self.map_points) - 1
         pose = np.array(map_T_laser, dtype=float)
-        last_step = np.inf
+        last_step = expected_error
         for iteration in range(1, config.refine_max_iterations + 1):
-            # the residual gate (and the convergence test) start once the gate is down to the
-            # inlier gate and the last step was within the residual gate: earlier, they would drop
-            # the far points that carry the correction
-            final = gate <= config.inlier_gate_m and last_step < self._residual_gate_m
+            # while the gate shrinks towards the inlier gate, every few beams are enough; the
+            # residual gate starts once the last step was within it: earlier, it would drop the
+            # far points that carry the correction
+            early = gate > config.inlier_gate_m and iteration < config.refine_max_iterations
             gate = max(gate, config.inlier_gate_m)
-            # one nearest-neighbour query per step; each map point carries its fitted line
-            points_map = se2.transform_points(pose, points_laser)
-            distance, index = self._tree.query(points_map, distance_upper_bound=gate)
-            matched = distance <= gate
-            index = np.minimum(index, last_index)
-            nx, ny, line_offset = self._map_lines[index].T
-            offset_x, offset_y = points_map[:, 0] - pose[0], points_map[:, 1] - pose[1]
-            residual = nx * points_map[:, 0] + ny * points_map[:, 1] - line_offset
-            incidence = np.abs(nx * offset_x + ny * offset_y) / beam_range
-            sigma2 = self._sigma_range2 * incidence * incidence + self._sigma_map2
-            is_line = self.map_is_line[index]
-            inlier = matched
-            if final:  # gate the residuals too once the pose is close
-                inlier = matched & (~is_line | (residual * residual <= self._residual_gate2 * sigma2))
-            use = inlier & is_line & (incidence >= config.min_incidence_cos)
-            # J = d residual / d (x, y, yaw * lever)
-            jacobian = np.column_stack([nx, ny, (ny * offset_x - nx * offset_y) / lever])
-            weight = np.where(use, 1.0 / sigma2, 0.0)
-            weighted = jacobian * weight[:, None]
-            information = weighted.T @ jacobian
-            # the information that tilting each normal by its own noise would fake: J with the tangent
-            tangent_jacobian = np.column_stack([ny, -nx, (-nx * offset_x - ny * offset_y) / lever])
-            fake = (tangent_jacobian * (weight * self._normal_variance[index])[:, None]).T @ tangent_jacobian
-            eigenvalues, eigenvectors, constrained = self._constrained_directions(information, fake)
-            basis = eigenvectors[:, constrained]
-            inverse = (basis / eigenvalues[constrained]) @ basis.T  # pseudo-inverse on the constrained part
-            step = -inverse @ (weighted.T @ residual)
-            pose = np.array([pose[0] + step[0], pose[1] + step[1], se2.wrap_angle(pose[2] + step[2] / lever)])
+            final = not early and last_step < self._residual_gate_m
+            every = config.refine_early_stride if early and len(points_laser) >= 3 * config.min_points else 1
+            fit = self._linearize(points_laser[::every], beam_range[::every], pose, gate, final)
+            step = -fit.inverse @ fit.gradient
+            pose = np.array([pose[0] + step[0], pose[1] + step[1],
+                             se2.wrap_angle(pose[2] + step[2] / config.yaw_lever_m)])
             last_step = np.hypot(step[0], step[1]) + abs(step[2])
-            if final and last_step < max(config.refine_convergence_m, config.refine_convergence_sigmas
-                                         * np.sqrt(1.0 / eigenvalues[constrained][0])):
+            if not fit.constrained.any():
+                break
+            tolerance = config.refine_convergence_sigmas / np.sqrt(fit.eigenvalues[fit.constrained][0])
+            if not early and last_step < max(config.refine_convergence_m, tolerance):
                 break
             gate *= 0.5
+        fit.residual[fit.use] += fit.jacobian_used @ step  # linearized at the final pose
+        return dataclasses.replace(fit, map_T_laser=pose, iterations=iteration)
+
+    def _linearize(self, points_laser, beam_range, map_T_laser, gate, residual_gate) -> _Linearization:
+        """The point-to-line problem at map_T_laser: one nearest-neighbour query, all vectorized."""
+        config = self.config
+        lever = config.yaw_lever_m
+        points_map = se2.transform_points(map_T_laser, points_laser)
+        distance, index = self._tree.query(points_map, distance_upper_bound=gate)
+        matched = distance <= gate
+        index = np.minimum(index, len(self.map_points) - 1)
+        # each map point carries its fitted line: residual = n . p - n . q
+        nx, ny, line_offset = self._map_lines[index].T
+        offset_x, offset_y = points_map[:, 0] - map_T_laser[0], points_map[:, 1] - map_T_laser[1]
+        residual = nx * points_map[:, 0] + ny * points_map[:, 1] - line_offset
+        incidence = np.abs(nx * offset_x + ny * offset_y) / beam_range
+        range_variance = self._sigma_range2 * incidence * incidence
+        sigma2 = range_variance + self._map_variance[index]
+        is_line = self.map_is_line[index]
+        inlier = matched
+        if residual_gate:
+            inlier = matched & (~is_line | (residual * residual <= self._residual_gate2 * sigma2))
+        use = inlier & is_line & (incidence >= config.min_incidence_cos)
+        # J = d residual / d (x, y, yaw * lever), and the same with the tangent in place of the normal
+        nx, ny, offset_x, offset_y = nx[use], ny[use], offset_x[use], offset_y[use]
+        jacobian = np.column_stack([nx, ny, (ny * offset_x - nx * offset_y) / lever])
+        tangent_jacobian = np.column_stack([ny, -nx, (-nx * offset_x - ny * offset_y) / lever])
+        weight = 1.0 / sigma2[use]
+        weighted = jacobian * weight[:, None]
+        information = weighted.T @ jacobian
+        # the information that tilting each normal by its own noise would fake
+        fake = (tangent_jacobian * (weight * self._normal_variance[index[use]])[:, None]).T @ tangent_jacobian
+        eigenvalues, eigenvectors, constrained = self._constrained_directions(information, fake)
+        basis = eigenvectors[:, constrained]
         return _Linearization(
-            map_T_laser=pose, iterations=iteration, use=use, inlier=inlier,
-            residual=residual + jacobian @ step,  # linearized at the final pose
-            weighted_jacobian=weighted[use], range_variance=self._sigma_range2 * incidence[use] ** 2,
-            map_index=index[use], eigenvalues=eigenvalues, eigenvectors=eigenvectors,
-            constrained=constrained, inverse=inverse)
+            map_T_laser=map_T_laser, iterations=0, use=use, inlier=inlier, residual=residual,
+            jacobian_used=jacobian, weighted_jacobian=weighted, gradient=weighted.T @ residual[use],
+            range_variance=range_variance[use], map_index=index[use], eigenvalues=eigenvalues,
+            eigenvectors=eigenvectors, constrained=constrained,
+            inverse=(basis / eigenvalues[constrained]) @ basis.T)  # pseudo-inverse on the constrained part
 
     def _constrained_directions(self, information, fake_information):
         """Eigen-directions of the information, and which of them the scan really constrains."""
@@ -351,8 +385,13 @@ class ScanToMapRegistration:
         weighted = fit.weighted_jacobian
         meat = (weighted * fit.range_variance[:, None]).T @ weighted
         if config.map_surface_stddev > 0:
-            _, group = np.unique(self._map_groups[fit.map_index], return_inverse=True)
-            summed = np.stack([np.bincount(group, weights=weighted[:, k]) for k in range(3)], axis=1)
+            # each used row's surface point is a weighted sum of map samples' errors: gather the
+            # rows' w_i J_i per map sample (or per correlation cell), then sum the outer products
+            leverage = self._surface.leverage[fit.map_index]  # (used, k)
+            samples = self._map_groups[self._surface.neighbours[fit.map_index]].ravel()
+            _, group = np.unique(samples, return_inverse=True)
+            contribution = (weighted[:, None, :] * leverage[..., None]).reshape(-1, 3)
+            summed = np.stack([np.bincount(group, weights=contribution[:, k]) for k in range(3)], axis=1)
             meat += config.map_surface_stddev ** 2 * summed.T @ summed
         covariance = fit.inverse @ meat @ fit.inverse
         # information: the inverse of that covariance on the constrained directions, zero elsewhere
@@ -383,32 +422,78 @@ class ScanToMapRegistration:
             **defaults)
 
 
-def _fit_map_lines(tree: cKDTree, map_points: np.ndarray, config: RegistrationConfig):
-    """Unit normal of the local line at every map point (PCA of its nearest map points), whether
-    the neighbourhood is line-like, and the variance of the normal's angle (rad^2)."""
+@dataclass(frozen=True, eq=False)
+class _MapSurface:
+    """The map's local surface at each map point, fitted once per map."""
+
+    point: np.ndarray  # (M, 2) surface point at each map point (smoothed, or the point itself)
+    normal: np.ndarray  # (M, 2) unit normal there
+    is_line: np.ndarray  # (M,) the neighbourhood is a curve, not a corner or a blob
+    normal_variance: np.ndarray  # (M,) variance of the normal's angle from the map's scatter (rad^2)
+    neighbours: np.ndarray  # (M, k) indices of the map points the surface point is made of
+    leverage: np.ndarray  # (M, k) d(surface point offset) / d(each neighbour's offset); rows sum to 1
+
+
+def _fit_map_surface(tree: cKDTree, map_points: np.ndarray, config: RegistrationConfig) -> _MapSurface:
+    """Fit a local curve at every map point: PCA of its nearest map points gives the tangent frame,
+    then (if config.smooth_map_surface) a least-squares parabola in that frame gives the surface
+    point and normal at the map point, averaging the map's scatter instead of trusting one sample
+    (a scan point's nearest sample is biased towards it). All vectorized over the map."""
     k = min(config.normal_neighbors, len(map_points))
     distance, index = tree.query(map_points, k=k, distance_upper_bound=config.normal_radius_m)
     near = np.isfinite(distance)
-    neighbours = map_points[np.where(near, index, 0)]
-    count = near.sum(axis=1)
-    mean = (neighbours * near[..., None]).sum(axis=1) / count[:, None]
-    centred = (neighbours - mean[:, None, :]) * near[..., None]
+    index = np.where(near, index, np.arange(len(map_points))[:, None])
+    weight = near.astype(float)
+    neighbours = map_points[index]
+    count = weight.sum(axis=1)
+    mean = (neighbours * weight[..., None]).sum(axis=1) / count[:, None]
+    centred = (neighbours - mean[:, None, :]) * weight[..., None]
     sxx = (centred[..., 0] ** 2).sum(axis=1)
     syy = (centred[..., 1] ** 2).sum(axis=1)
     sxy = (centred[..., 0] * centred[..., 1]).sum(axis=1)
-    # closed-form 2x2 eigen-decomposition: the line direction is at angle theta
+    # closed-form 2x2 eigen-decomposition: the tangent is at angle theta
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    normals = np.column_stack([-np.sin(theta), np.cos(theta)])
+    tangent = np.column_stack([np.cos(theta), np.sin(theta)])
+    normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     half_trace = 0.5 * (sxx + syy)
     spread = np.sqrt((0.5 * (sxx - syy)) ** 2 + sxy ** 2)
     lambda_max, lambda_min = half_trace + spread, np.maximum(half_trace - spread, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         flatness = np.sqrt(lambda_min / lambda_max)
     is_line = (count >= 3) & (lambda_max > 0) & (flatness <= config.max_line_flatness)
-    # variance of the fitted normal's angle: slope variance of a line fit to the neighbours
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normal_variance = np.where(is_line, lambda_min / np.maximum(count - 2, 1) / lambda_max, 0.0)
-    return normals, is_line, normal_variance
+    # v = a + b u + c u^2 in the tangent frame (u along, v across); c only with 5+ points
+    u = np.einsum("mkd,md->mk", neighbours - mean[:, None, :], tangent)
+    v = np.einsum("mkd,md->mk", neighbours - mean[:, None, :], normal)
+    u_here = np.einsum("md,md->m", map_points - mean, tangent)
+    degree = 2 if config.smooth_map_surface else 1
+    basis = np.stack([np.ones_like(u), u, u * u], axis=-1)[..., : degree + 1]  # (M, k, d)
+    basis_here = np.stack([np.ones_like(u_here), u_here, u_here ** 2], axis=-1)[:, : degree + 1]
+    normal_matrix = np.einsum("mk,mki,mkj->mij", weight, basis, basis)
+    normal_matrix += np.eye(degree + 1) * 1e-12
+    if degree == 2:  # no curvature from fewer than 5 points
+        normal_matrix[:, 2, 2] += np.where(count >= 5, 0.0, 1e6)
+    inverse = np.linalg.inv(normal_matrix)
+    coefficients = np.einsum("mij,mk,mkj,mk->mi", inverse, weight, basis, v)
+    fit = np.einsum("mki,mi->mk", basis, coefficients)
+    scatter = ((v - fit) ** 2 * weight).sum(axis=1) / np.maximum(count - (degree + 1), 1)
+    if config.smooth_map_surface:
+        v_here = np.einsum("mi,mi->m", basis_here, coefficients)
+        slope = coefficients[:, 1] + 2.0 * coefficients[:, 2] * u_here
+        point = mean + u_here[:, None] * tangent + v_here[:, None] * normal
+        leverage = np.einsum("mi,mij,mkj,mk->mk", basis_here, inverse, basis, weight)
+    else:  # the map point itself, with the PCA normal
+        slope = np.zeros(len(map_points))
+        point = map_points.copy()
+        leverage = (index == np.arange(len(map_points))[:, None]) & near
+        leverage = leverage / np.maximum(leverage.sum(axis=1, keepdims=True), 1)
+    surface_normal = normal - slope[:, None] * tangent
+    surface_normal /= np.linalg.norm(surface_normal, axis=1, keepdims=True)
+    # variance of the slope at the map point from the neighbours' scatter about the fit
+    slope_basis = np.stack([np.zeros_like(u_here), np.ones_like(u_here), 2.0 * u_here], axis=-1)[:, : degree + 1]
+    normal_variance = scatter * np.einsum("mi,mij,mj->m", slope_basis, inverse, slope_basis)
+    normal_variance = np.where(is_line, normal_variance, 0.0)
+    return _MapSurface(point=point, normal=surface_normal, is_line=is_line, normal_variance=normal_variance,
+                       neighbours=index, leverage=leverage * weight)
 
 
 def _error_groups(map_points: np.ndarray, cell_m: float) -> np.ndarray:

@@ -100,11 +100,16 @@ class Simulation:
 
     def advance_to_next_scan(self) -> SensorFrame:
         """Step the physics one laser period and return the scan and odometry at its end."""
-        max_change = self.config.wheel_acceleration * self.timestep
         ctrl = self.data.ctrl
-        for _ in range(self.steps_per_scan):
-            ctrl[:] = ctrl + np.clip(self._target - ctrl, -max_change, max_change)
-            mujoco.mj_step(self.model, self.data)
+        remaining = self.steps_per_scan
+        if np.any(ctrl != self._target):
+            max_change = self.config.wheel_acceleration * self.timestep
+            while remaining and np.any(ctrl != self._target):
+                ctrl[:] = ctrl + np.clip(self._target - ctrl, -max_change, max_change)
+                mujoco.mj_step(self.model, self.data)
+                remaining -= 1
+        if remaining:
+            mujoco.mj_step(self.model, self.data, remaining)  # at the target: no ramp to apply
         self._scan_index += 1
         mujoco.mj_kinematics(self.model, self.data)  # xpos/xmat lag qpos by one step otherwise
         world_T_laser = self.world_T_laser()

@@ -1,0 +1,110 @@
+"""``duckiesim bench``: speed figures measured side by side in one process, as ratios where a
+baseline exists (machines here are shared and noisy: ratios travel, absolute times do not).
+
+Each figure is the median over repetitions; the JSON keeps the raw medians too.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from duckiesim import outputs
+
+
+def _median_us(function, repetitions: int) -> float:
+    samples = []
+    for _ in range(repetitions):
+        start = time.perf_counter()
+        function()
+        samples.append(time.perf_counter() - start)
+    return float(np.median(samples) * 1e6)
+
+
+def _interleaved(functions: dict, repetitions: int, rounds: int = 5) -> dict:
+    """Median microseconds of each function, measured in alternating rounds so drift hits all."""
+    samples = {name: [] for name in functions}
+    for _ in range(rounds):
+        for name, function in functions.items():
+            samples[name].append(_median_us(function, repetitions))
+    return {name: float(np.median(values)) for name, values in samples.items()}
+
+
+def bench_laser(quick: bool) -> dict:
+    from duckiesim.robot import load_robot
+    from duckiesim.sim import Simulation
+    from duckiesim.world import build_world
+
+    robot = load_robot()
+    world = build_world(robot, "default")
+    simulation = Simulation(world, robot, np.random.default_rng(0))
+    model, data, lidar = simulation.model, simulation.data, simulation.lidar
+    mujoco.mj_forward(model, data)
+    world_T_laser = simulation.world_T_laser()
+    samples = robot.laser.samples
+    origin = world_T_laser[:3, 3].copy()
+    vec = (lidar._directions_laser @ world_T_laser[:3, :3].T).ravel()
+    geomid = np.zeros(samples, dtype=np.int32)
+    dist = np.zeros(samples)
+    geomgroup = lidar._geomgroup
+
+    def raw():
+        mujoco.mj_multiRay(model, data, origin, vec, geomgroup, True, -1, geomid, dist, None, samples,
+                           robot.laser.range_max)
+
+    single_id = np.zeros(1, dtype=np.int32)
+    directions = vec.reshape(-1, 3)
+
+    def python_loop():
+        for direction in directions:
+            mujoco.mj_ray(model, data, origin, direction, geomgroup, 1, -1, single_id)
+
+    repetitions = 50 if quick else 300
+    times = _interleaved({"duckiesim": lambda: lidar.scan(data, world_T_laser), "raw": raw}, repetitions)
+    loop_us = _median_us(python_loop, 3 if quick else 10)
+
+    def physics_steps():
+        for _ in range(100):
+            mujoco.mj_step(model, data)
+
+    step_us = _median_us(physics_steps, 5 if quick else 30) / 100
+    return {
+        "laser_scan_us": times["duckiesim"],
+        "multiray_raw_us": times["raw"],
+        "laser_vs_raw_ratio": times["duckiesim"] / times["raw"],
+        "mj_ray_python_loop_us": loop_us,
+        "python_loop_vs_raw_ratio": loop_us / times["raw"],
+        "physics_step_us": step_us,
+        "beams": samples,
+        "world_geoms": int(model.ngeom),
+    }
+
+
+def bench_run(quick: bool) -> dict:
+    from duckiesim.config import RunConfig
+    from duckiesim.run import execute, prepare
+
+    duration = 10.0 if quick else 60.0
+    setup = prepare(RunConfig(duration=duration, localizer="none"))
+    log, _, wall = execute(setup, progress=False)
+    return {"run_none_sim_seconds": duration, "run_none_wall_seconds": wall,
+            "run_none_realtime_factor": duration / wall}
+
+
+def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
+    figures = {}
+    figures.update(bench_laser(quick))
+    figures.update(bench_run(quick))
+    for name, value in figures.items():
+        print(f"{name:32s} {value:12.3f}" if isinstance(value, float) else f"{name:32s} {value:>12}")
+    if json_path is not None:
+        outputs.write_json(json_path, figures)
+    return figures
+
+
+if __name__ == "__main__":
+    print(json.dumps(run_bench(quick=True), indent=2))

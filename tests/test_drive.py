@@ -1,0 +1,54 @@
+"""Driving: achieved speeds against commands, and odometry against the true path."""
+
+import numpy as np
+import pytest
+
+from duckiesim.config import RunConfig
+from duckiesim.metrics import relative_drift
+from duckiesim.run import execute, prepare
+from duckiesim.sim import Simulation
+from duckiesim.world import build_world
+
+
+@pytest.fixture(scope="module")
+def open_floor(tmp_path_factory):
+    path = tmp_path_factory.mktemp("worlds") / "floor.xml"
+    path.write_text('<mujoco><worldbody><geom type="plane" size="50 50 0.1"/></worldbody></mujoco>')
+    return path
+
+
+@pytest.mark.parametrize("v, w", [(0.3, 0.0), (0.2, 0.5), (0.0, 1.0), (0.5, -0.3)])
+def test_steady_state_twist_within_two_percent(mybot, open_floor, v, w):
+    world = build_world(mybot, open_floor)
+    simulation = Simulation(world, mybot, np.random.default_rng(0))
+    simulation.set_cmd_vel(v, w)
+    for _ in range(120):  # 3 s: the ramp and the transient are over
+        simulation.advance_to_next_scan()
+    achieved = np.array([simulation.base_twist() for _ in range(40) if simulation.advance_to_next_scan()])
+    v_achieved, w_achieved = achieved.mean(axis=0)
+    # base_link is 0.1 m behind the axle: its forward speed is the axle's, v. 2% of the larger of
+    # the commanded speed and the wheels' rim speed from turning (w * separation / 2).
+    rim_speed = abs(w) * mybot.wheel_separation / 2
+    assert v_achieved == pytest.approx(v, abs=0.02 * max(abs(v), rim_speed))
+    assert w_achieved == pytest.approx(w, abs=0.02 * max(abs(w), 0.05))
+
+
+def test_wheel_odometry_drift_under_one_percent_on_figure8():
+    setup = prepare(RunConfig(duration=60.0, trajectory="figure8"))
+    log, interrupted, _ = execute(setup, progress=False)
+    assert not interrupted
+    drift = relative_drift(np.array(log.map_T_base), np.array(log.odom_T_base))
+    assert drift["path_length_m"] > 15.0  # it really drove the figure
+    assert drift["drift_fraction"] < 0.01
+
+
+def test_encoder_noise_and_slip_make_odometry_worse():
+    from duckiesim.config import EncoderConfig, SimulationConfig
+
+    noisy = RunConfig(duration=20.0, simulation=SimulationConfig(encoders=EncoderConfig(0.01, 0.01)))
+    clean_setup, noisy_setup = prepare(RunConfig(duration=20.0)), prepare(noisy)
+    clean_log, _, _ = execute(clean_setup, progress=False)
+    noisy_log, _, _ = execute(noisy_setup, progress=False)
+    clean = relative_drift(np.array(clean_log.map_T_base), np.array(clean_log.odom_T_base))
+    noisy = relative_drift(np.array(noisy_log.map_T_base), np.array(noisy_log.odom_T_base))
+    assert noisy["drift_m"] > 3 * clean["drift_m"]
