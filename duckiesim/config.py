@@ -31,6 +31,9 @@ class SimulationConfig:
     encoders: EncoderConfig = field(default_factory=EncoderConfig)
 
 
+from duckiesim.localizer_config import LocalizerConfig  # noqa: E402  (after the simulation config)
+
+
 @dataclass(frozen=True)
 class RunConfig:
     world: str = "default"
@@ -47,6 +50,7 @@ class RunConfig:
     localizer: str = "none"
     save_scans: bool = False
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    localization: LocalizerConfig = field(default_factory=LocalizerConfig)
 
     def __post_init__(self):
         if self.duration <= 0:

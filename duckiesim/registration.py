@@ -70,6 +70,8 @@ class RegistrationConfig:
     normal_radius_m: float = 0.15  # ... and no farther than this
     max_line_flatness: float = 0.2  # sqrt(lambda_min / lambda_max) of that PCA; above: no line
     smooth_map_surface: bool = True  # fit a local parabola to the map points (else: trust each point)
+    max_surface_misfit_m: float = 0.0005  # rms scatter about that fit allowed beyond ...
+    max_surface_misfit_sigmas: float = 2.0  # ... this many map surface stddevs
     min_incidence_cos: float = 0.1  # drop beams that graze a surface more than this
 
     # --- noise model ---
@@ -491,6 +493,9 @@ def _fit_map_surface(tree: cKDTree, map_points: np.ndarray, config: Registration
     # variance of the slope at the map point from the neighbours' scatter about the fit
     slope_basis = np.stack([np.zeros_like(u_here), np.ones_like(u_here), 2.0 * u_here], axis=-1)[:, : degree + 1]
     normal_variance = scatter * np.einsum("mi,mij,mj->m", slope_basis, inverse, slope_basis)
+    # a corner or a blob leaves more scatter about the fitted curve than the map's noise explains
+    misfit2 = (config.max_surface_misfit_sigmas * config.map_surface_stddev) ** 2 + config.max_surface_misfit_m ** 2
+    is_line &= scatter <= misfit2
     normal_variance = np.where(is_line, normal_variance, 0.0)
     return _MapSurface(point=point, normal=surface_normal, is_line=is_line, normal_variance=normal_variance,
                        neighbours=index, leverage=leverage * weight)

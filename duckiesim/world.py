@@ -230,3 +230,22 @@ def _check_start_is_free(world: World, data: mujoco.MjData, map_T_base: np.ndarr
             name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom {other}"
             x, y, yaw = map_T_base
             raise WorldError(f"{world.source}: start {x:g},{y:g},{yaw:g} puts the robot inside obstacle '{name}'")
+
+
+def obstacle_shapes(obstacles: list[Obstacle]) -> tuple[list[np.ndarray], list[tuple[float, float, float]]]:
+    """(polygons, circles) of the obstacles at laser height, as duckiesim.maps takes them."""
+    polygons = [o.polygon() for o in obstacles if o.kind == "box"]
+    circles = [(float(o.center_xy[0]), float(o.center_xy[1]), float(o.half_size_xy[0]))
+               for o in obstacles if o.kind != "box"]
+    return polygons, circles
+
+
+def reference_grid(world: World, resolution: float = 0.02, margin: float = 0.5):
+    """An occupancy grid rasterized from the world's true geometry (a reference, not a SLAM map)."""
+    from duckiesim.maps import rasterize_polygons
+
+    polygons, circles = obstacle_shapes(world.obstacles)
+    extents = [p for p in polygons] + [np.array([[cx - r, cy - r], [cx + r, cy + r]]) for cx, cy, r in circles]
+    corners = np.vstack(extents)
+    low, high = corners.min(axis=0) - margin, corners.max(axis=0) + margin
+    return rasterize_polygons(polygons, circles, resolution, (*low, *high))

@@ -1,0 +1,158 @@
+"""The localizer: an EKF on [x, y, yaw] predicted from motion and corrected by registering each
+scan against the map (``ekf-icp``), or the original system's method for comparison
+(``ekf-icp-seed``).
+
+Per scan: predict, put the scan in the map frame through the predicted pose and the laser's
+extrinsic, register it, turn the registered laser pose into a base pose measurement with the
+registration's information matrix (zero along directions the scan does not constrain), update with
+a chi-square gate. Faults (no valid beam, too few correspondences, a rejected innovation) skip the
+correction and are counted by reason; the filter keeps predicting.
+
+Health (tracking / uncertain / lost) comes from sustained evidence: how long since the last
+accepted correction, and how many consecutive scans failed or were gated out.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from duckiesim import ekf, se2
+from duckiesim.errors import ConfigError
+from duckiesim.localizer_config import LocalizerConfig
+from duckiesim.registration import RegistrationConfig, get_registration
+from duckiesim.scan import scan_to_points
+
+
+@dataclass(frozen=True)
+class Estimate:
+    map_T_base: np.ndarray
+    covariance: np.ndarray
+    corrected: bool
+    health: str
+    inlier_share: float | None = None
+    inliers: np.ndarray | None = None  # per valid beam, for drawing
+
+
+class EkfIcpLocalizer:
+    def __init__(self, method: str, config: LocalizerConfig, robot, map_points: np.ndarray,
+                 registration_config: RegistrationConfig, initial_map_T_base: np.ndarray,
+                 initial_odom_T_base: np.ndarray | None = None):
+        if method not in ("ekf-icp", "ekf-icp-seed"):
+            raise ConfigError(f"unknown localizer method {method!r}")
+        self.method = method
+        self.config = config
+        self.map_points = np.asarray(map_points, dtype=float)
+        self.registration = get_registration(registration_config, self.map_points)
+        self.base_T_laser = robot.base_T_laser
+        self.angles = robot.laser.angles
+        self.state = np.asarray(initial_map_T_base, dtype=float).copy()
+        if method == "ekf-icp-seed":
+            self.seed_motion = ekf.SeedMotion(config.seed_process_variance, 1.0)
+            self.cov = self.seed_motion.prior_covariance()
+        else:
+            self.cov = np.diag(np.square(config.initial_stddev))
+        noise = config.motion_noise
+        self.motion_noise = ekf.MotionNoise(noise.alpha1, noise.alpha2, noise.alpha3, noise.alpha4,
+                                            noise.floor_position_var_per_s, noise.floor_yaw_var_per_s)
+        self._last_odom = None if initial_odom_T_base is None else np.asarray(initial_odom_T_base, dtype=float)
+        self._since_accepted = 0.0
+        self._consecutive_failures = 0
+        self.applied = 0
+        self.rejected = 0
+        self.skipped = Counter()
+
+    def _laser_jacobian(self, map_T_base: np.ndarray) -> np.ndarray:
+        """d(map_T_laser) / d(map_T_base) for a fixed extrinsic."""
+        lx, ly, _ = self.base_T_laser
+        c, s = np.cos(map_T_base[2]), np.sin(map_T_base[2])
+        return np.array([[1.0, 0.0, -s * lx - c * ly], [0.0, 1.0, c * lx - s * ly], [0.0, 0.0, 1.0]])
+
+    def predict(self, odom_T_base: np.ndarray, cmd_vel: tuple[float, float], dt: float) -> None:
+        if self.method == "ekf-icp-seed":
+            self.state, self.cov = self.seed_motion.predict(self.state, self.cov, cmd_vel[0], cmd_vel[1], dt)
+        elif self._last_odom is not None:
+            self.state, self.cov = ekf.predict_from_odometry(self.state, self.cov, self._last_odom, odom_T_base,
+                                                             self.motion_noise, dt=dt)
+        self._last_odom = np.asarray(odom_T_base, dtype=float)
+
+    def correct(self, ranges: np.ndarray):
+        """Register the scan and update; returns (accepted, registration result or None)."""
+        points_laser = scan_to_points(ranges, self.angles)
+        guess = se2.compose(self.state, self.base_T_laser)
+        jacobian = self._laser_jacobian(self.state)
+        result = self.registration.register(points_laser, guess, jacobian @ self.cov @ jacobian.T)
+        if not result.success:
+            self.skipped[result.reason.split(" (")[0]] += 1
+            return False, result
+        measured_map_T_base = se2.compose(result.map_T_laser, se2.inverse(self.base_T_laser))
+        if self.method == "ekf-icp-seed":
+            fitness = result.rms_residual_m ** 2
+            R = self.config.icp_score_scale * max(fitness, 1e-12) * np.eye(3)
+            update = ekf.update_pose(self.state, self.cov, measured_map_T_base, R, gate_probability=None)
+        else:
+            # the laser pose is a function of the base pose: information maps as J^T I J
+            information = jacobian.T @ result.information @ jacobian
+            update = ekf.update_pose(self.state, self.cov, measured_map_T_base, information=information,
+                                     gate_probability=self.config.gate_probability)
+        if not update.accepted:
+            self.rejected += 1
+            return False, result
+        self.state, self.cov = update.state, update.cov
+        self.applied += 1
+        return True, result
+
+    def step(self, frame, cmd_vel: tuple[float, float], dt: float) -> Estimate:
+        self.predict(frame.odom_T_base, cmd_vel, dt)
+        accepted, result = self.correct(frame.ranges)
+        if accepted:
+            self._since_accepted, self._consecutive_failures = 0.0, 0
+        else:
+            self._since_accepted += dt
+            self._consecutive_failures += 1
+        return Estimate(self.state.copy(), self.cov.copy(), accepted, self.health(),
+                        None if result is None else float(result.inlier_share),
+                        None if result is None else result.inlier_mask)
+
+    def health(self) -> str:
+        config = self.config
+        if self._since_accepted >= config.lost_after_s or self._consecutive_failures >= config.lost_after_rejections:
+            return "lost"
+        if self._since_accepted >= config.uncertain_after_s:
+            return "uncertain"
+        return "tracking"
+
+    def counters(self) -> dict:
+        return {"corrections_applied": self.applied, "corrections_rejected": self.rejected,
+                "corrections_skipped": int(sum(self.skipped.values())),
+                "corrections_skipped_by_reason": dict(sorted(self.skipped.items()))}
+
+
+def load_localization_map(map_path: str | None, world):
+    """The map the localizer matches against: ``--map``, else the world's shipped map, else (for a
+    world without one) a grid rasterized from the world's true geometry. Returns (grid, label)."""
+    from pathlib import Path
+
+    from duckiesim import resources
+    from duckiesim.maps import load_map
+    from duckiesim.world import reference_grid
+
+    if map_path is not None:
+        return load_map(map_path, require_occupied=True), str(map_path)
+    shipped = resources.maps_dir() / f"{world.name}.yaml"
+    if Path(world.source).resolve().parent == resources.worlds_dir().resolve() and shipped.is_file():
+        return load_map(shipped, require_occupied=True), str(shipped)
+    return reference_grid(world), "rasterized from the world's geometry"
+
+
+def make_localizer(config, robot, world) -> EkfIcpLocalizer:
+    from duckiesim.maps import grid_to_points
+
+    grid, _ = load_localization_map(config.map, world)
+    registration = RegistrationConfig(range_noise_stddev_m=max(robot.laser.noise_stddev, 1e-4),
+                                      map_resolution_m=grid.resolution)
+    initial = world.spawn_map_T_base if config.initial_pose is None else np.array(config.initial_pose, dtype=float)
+    return EkfIcpLocalizer(config.localizer, config.localization, robot, grid_to_points(grid), registration,
+                           initial, initial_odom_T_base=np.zeros(3))
