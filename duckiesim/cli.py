@@ -77,6 +77,20 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     _robot_options(run)
 
+    mapping = commands.add_parser("map", help="drive a world and build its ROS map (pgm + yaml)")
+    mapping.add_argument("--world", default="default", help="shipped world name or MJCF file")
+    mapping.add_argument("--start", type=_pose, default=None, metavar="X,Y,YAW", help="true start pose")
+    map_drivers = mapping.add_mutually_exclusive_group()
+    map_drivers.add_argument("--trajectory", default="explore", help="explore | square | figure8 | waypoint file")
+    map_drivers.add_argument("--teleop", action="store_true", help="drive with the keyboard")
+    mapping.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
+    mapping.add_argument("--resolution", type=float, default=0.02, help="cell size in m (default 0.02)")
+    mapping.add_argument("--poses", choices=("slam", "truth"), default="slam",
+                         help="scan-matching front end (default) or the true poses (a reference map)")
+    mapping.add_argument("--seed", type=int, default=0)
+    mapping.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.pgm/.yaml/.tum/.json")
+    mapping.add_argument("--no-progress", action="store_true")
+
     bench = commands.add_parser("bench", help="measure speed ratios in one process")
     bench.add_argument("--json", default=None, help="also write the figures as JSON")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
@@ -129,7 +143,8 @@ def _cmd_run(args) -> int:
         driver = KeyboardTeleop()
     viz = RerunViz(Path(args.rrd)) if args.rrd else RerunViz(spawn=True) if args.spawn else None
     try:
-        result = run(config, Path(args.out) if args.out else None, viz, progress=not args.no_progress,
+        result = run(config, Path(args.out) if args.out else None, viz,
+                     progress=not (args.no_progress or config.teleop),
                      driver=driver, realtime=config.teleop)
     finally:
         if driver is not None:
@@ -156,6 +171,32 @@ def _print_summary(result) -> None:
     print("; ".join(parts), file=sys.stderr)
 
 
+def _cmd_map(args) -> int:
+    from duckiesim.config import RunConfig
+    from duckiesim.mapmaker import MapConfig, build_map
+
+    if not args.resolution > 0:
+        raise DuckiesimError(f"map: --resolution must be positive, not {args.resolution:g}")
+    config = RunConfig(world=args.world, start=args.start, trajectory=args.trajectory, teleop=args.teleop,
+                       duration=args.duration, seed=args.seed)
+    driver = None
+    if args.teleop:
+        from duckiesim.teleop import KeyboardTeleop
+
+        driver = KeyboardTeleop()
+    try:
+        figures = build_map(config, MapConfig(resolution=args.resolution, poses=args.poses), Path(args.out),
+                            progress=not (args.no_progress or args.teleop), driver=driver)
+    finally:
+        if driver is not None:
+            driver.close()
+    print(f"map {args.out}.pgm/.yaml: {figures['occupied_on_surface'] * 100:.1f}% of occupied cells within a cell "
+          f"of a true surface, {figures['surface_covered'] * 100:.1f}% of the seen surface covered; front end "
+          f"drift {100 * figures['front_end_end_drift_m']:.2f} cm at the end (max "
+          f"{100 * figures['front_end_max_error_m']:.2f} cm); {figures['wall_seconds']:.1f} s wall", file=sys.stderr)
+    return EXIT_INTERRUPTED if figures["interrupted"] else 0
+
+
 def _cmd_bench(args) -> int:
     from duckiesim.bench import run_bench
 
@@ -169,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         args = _build_parser().parse_args(argv)
         if args.verbose:
             logging.getLogger("duckiesim").setLevel(logging.INFO)
-        handler = {"urdf": _cmd_urdf, "run": _cmd_run, "bench": _cmd_bench}[args.command]
+        handler = {"urdf": _cmd_urdf, "run": _cmd_run, "map": _cmd_map, "bench": _cmd_bench}[args.command]
         return handler(args)
     except DuckiesimError as error:
         print(f"duckiesim: error: {error}", file=sys.stderr)

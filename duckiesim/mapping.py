@@ -107,18 +107,16 @@ class OccupancyMapper:
         with np.errstate(divide="ignore", invalid="ignore"):
             slope = np.where(counts > 0, (b_out - b_in) / (a_out - a_in), 0.0)
         # Crossing number i of the flat array is line j = ramp[i] + base of its beam; the cell it
-        # enters has a index j going forward, j - 1 going backward, and b index floor(b) where b
-        # grows, ceil(b) - 1 where it shrinks (they differ only when the crossing is a corner).
-        # With s = -1 where b shrinks: ceil(b) - 1 = s * (floor(s * b) + 1).
-        base = first - (np.cumsum(counts) - counts)
-        entered = (ramp + np.repeat(base - ~forward, counts)).astype(np.intp)
-        sign = np.where(slope * np.where(forward, 1.0, -1.0) < 0, -1.0, 1.0)
-        b = (np.repeat(sign * (b_in + (base - a_in) * slope), counts)
-             + ramp * np.repeat(sign * slope, counts))
-        np.floor(b, out=b)
-        b += np.repeat(sign < 0, counts)
-        b *= np.repeat(sign, counts)
-        b_cell = b.astype(np.intp)
+        # enters has a index j going forward, j - 1 going backward, and b index that of b a hair
+        # further along the beam (which only matters where the crossing is a grid corner).
+        offset = np.cumsum(counts) - counts
+        entered = (ramp + np.repeat(first - offset - ~forward, counts)).astype(np.intp)
+        # b = b_in + (j - a_in) slope, with j - a_in formed first: exact where a beam starts on
+        # a grid line, so that a start on a corner picks its cell by direction, not by rounding.
+        nudge = 1e-9 * np.sign(b_out - b_in)
+        b = ((ramp + np.repeat((first - a_in) - offset, counts)) * np.repeat(slope, counts)
+             + np.repeat(b_in + nudge, counts))
+        b_cell = b.astype(np.intp)  # b >= 0 up to rounding: truncation is floor
         np.clip(b_cell, 0, b_size - 1, out=b_cell)  # b is in [0, b_size] up to rounding
         entered *= a_stride
         b_cell *= b_stride

@@ -32,11 +32,11 @@ from duckiesim.errors import MapError
 
 UNKNOWN, FREE, OCCUPIED = -1, 0, 100
 MODES = ("trinary", "scale", "raw")
-# Thresholds written into new maps: nav2 map_saver's defaults. ROS 1 map_saver writes
-# free_thresh 0.196, which sits 8e-5 below the shade of its own unknown pixel (205): 0.25 is the
-# robust choice, and both read the same pixels 0/205/254 the same way.
+# Thresholds of new maps: ROS 1 map_saver's. nav2's map_saver writes free_thresh 0.25, under
+# which its own unknown grey 205 (p = 50/255 = 0.19608) reloads as FREE (slam_toolbox#587);
+# with 0.196 it stays unknown. For other thresholds save_map picks grey levels that survive.
 DEFAULT_OCCUPIED_THRESH = 0.65
-DEFAULT_FREE_THRESH = 0.25
+DEFAULT_FREE_THRESH = 0.196
 # map_saver's trinary pixels (negate: 0): occupied black, free near-white, unknown grey.
 _SAVER_PIXEL = {OCCUPIED: 0, FREE: 254, UNKNOWN: 205}
 _REQUIRED_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
@@ -587,11 +587,14 @@ def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_
       face midpoint is pulled back by h(n), with n from the gradient of the smoothed grid.
       (Plain occupied-cell centres are biased toward free space by res/2 min(|nx|, |ny|).)
 
-    Measured on random boxes and discs (tests/test_maps.py), mean signed distance to the true
-    surface (+ = in free space), overlap grids: 0.05 m cells -0.2 mm here vs +8.4 mm for cell
-    centres; 0.02 m cells -0.05 mm vs +3.4 mm. What remains is zero-mean but per wall: a wall
-    along a grid axis keeps its sub-cell offset, uniform in +-res/2 (rms res/sqrt(12): 14 mm at
-    0.05 m, 6 mm at 0.02 m), which no binary grid can recover.
+    Measured on 36 random boxes and discs (tests/test_maps.py), signed distance to the true
+    surface (+ = in free space), overlap grids, these points vs plain boundary-cell centres:
+      0.05 m cells: mean -0.4 mm, median |d| 9.2 mm, rms 12.4 mm  (centres: +6.3, 11.8, 15.9)
+      0.02 m cells: mean +0.2 mm, median |d| 4.0 mm, rms 5.0 mm   (centres: +3.0, 5.4, 6.6)
+    "centre" grids with convention="centre": mean +0.6 / -0.2 mm (centres: -22 / -9.5 mm).
+    What remains is zero-mean over walls but constant along each one: a wall along a grid axis
+    keeps its sub-cell offset, uniform in +-res/2 (rms res/sqrt(12): 14 mm at 0.05 m, 6 mm at
+    0.02 m), which no binary grid can recover. Using the wrong convention costs ~res/2.
     """
     if convention not in ("overlap", "centre"):
         raise ValueError(f"convention must be 'overlap' or 'centre', got {convention!r}")

@@ -215,12 +215,17 @@ class ScanToMapRegistration:
     def register(self, points_laser: np.ndarray, map_T_laser_guess, guess_cov=None) -> RegistrationResult:
         """Register one scan (N, 2) in the laser frame, starting from map_T_laser_guess (3,)."""
         config = self.config
-        points_laser = np.asarray(points_laser, dtype=float).reshape(-1, 2)
-        guess = np.asarray(map_T_laser_guess, dtype=float)
-        # 1. keep only valid points
+        points_laser = np.asarray(points_laser, dtype=float)
+        guess = np.asarray(map_T_laser_guess, dtype=float).reshape(-1)
+        if points_laser.size == 0:
+            points_laser = points_laser.reshape(0, 2)
+        if points_laser.ndim != 2 or points_laser.shape[1] != 2:
+            return self._failed(f"points must be (N, 2), got {points_laser.shape}", guess, 0)
+        if guess.shape != (3,) or not np.isfinite(guess).all():
+            return self._failed(f"the guess must be 3 finite numbers, got {guess}", guess, len(points_laser))
+        # 1. keep only valid points (finite, and not at the laser itself)
         valid = np.isfinite(points_laser).all(axis=1)
-        if not np.isfinite(guess).all():
-            return self._failed("the guess is not finite", guess, len(points_laser))
+        valid[valid] = np.hypot(points_laser[valid, 0], points_laser[valid, 1]) > 1e-6
         if valid.sum() < config.min_points:
             return self._failed(f"only {int(valid.sum())} valid points (< {config.min_points})", guess, len(valid))
         points = points_laser[valid]
@@ -269,7 +274,8 @@ class ScanToMapRegistration:
         points_xyz = np.column_stack([points, np.zeros(len(points))])
         matrix = self._kiss.align_points_to_map(points_xyz, voxel_map, se2.to_matrix4(map_T_laser),
                                                 max_distance, kernel)
-        return se2.from_matrix(matrix)
+        aligned = se2.from_matrix(matrix)
+        return aligned if np.isfinite(aligned).all() else np.array(map_T_laser, dtype=float)
 
     def _refine(self, points_laser, beam_range, map_T_laser, gate, expected_error) -> _Linearization:
         """Point-to-line Gauss-Newton from map_T_laser; the gate (m) halves each step down to the
@@ -292,12 +298,16 @@ class ScanToMapRegistration:
                              se2.wrap_angle(pose[2] + step[2] / config.yaw_lever_m)])
             last_step = np.hypot(step[0], step[1]) + abs(step[2])
             if not fit.constrained.any():
+                step[:] = 0.0
                 break
             tolerance = config.refine_convergence_sigmas / np.sqrt(fit.eigenvalues[fit.constrained][0])
             if not early and last_step < max(config.refine_convergence_m, tolerance):
                 break
             gate *= 0.5
-        fit.residual[fit.use] += fit.jacobian_used @ step  # linearized at the final pose
+        if every > 1:  # stopped early: judge on all beams
+            fit = self._linearize(points_laser, beam_range, pose, gate, final)
+        else:
+            fit.residual[fit.use] += fit.jacobian_used @ step  # linearized at the final pose
         return dataclasses.replace(fit, map_T_laser=pose, iterations=iteration)
 
     def _linearize(self, points_laser, beam_range, map_T_laser, gate, residual_gate) -> _Linearization:
@@ -418,8 +428,9 @@ class ScanToMapRegistration:
                         inlier_mask=np.zeros(num_points, dtype=bool), weakest_eigenvalue=0.0,
                         condition_number=float("inf"), num_unconstrained=3)
         defaults.update(fields)
+        guess = np.array(guess, dtype=float).reshape(-1)
         return RegistrationResult(
-            success=False, reason=reason, map_T_laser=np.array(guess, dtype=float),
+            success=False, reason=reason, map_T_laser=guess if guess.shape == (3,) else np.full(3, np.nan),
             covariance=np.eye(3) * self.config.unconstrained_variance, information=np.zeros((3, 3)),
             **defaults)
 

@@ -16,13 +16,13 @@ from duckiesim.maps import OccupancyGrid
 # --- helpers ---------------------------------------------------------------------------------
 
 
-def write_map(folder, name="m", image=None, image_bytes=None, image_name=None, **meta):
+def write_map(folder, name="m", pil_image=None, image_bytes=None, image_name=None, **meta):
     """Write NAME.yaml (keys in meta, map_server defaults otherwise) and its image bytes."""
     image_name = image_name or f"{name}.pgm"
     if image_bytes is not None:
         (folder / image_name).write_bytes(image_bytes)
-    elif image is not None:
-        image.save(folder / image_name)
+    elif pil_image is not None:
+        pil_image.save(folder / image_name)
     keys = {"image": image_name, "resolution": 0.05, "origin": [0.0, 0.0, 0.0], "negate": 0,
             "occupied_thresh": 0.65, "free_thresh": 0.196}
     keys.update(meta)
@@ -95,7 +95,7 @@ def test_saved_trinary_pgm_uses_map_saver_pixels(tmp_path):
     # Image row 0 is the TOP of the map (grid row 1); occupied 0, free 254, unknown 205.
     assert data[-6:] == bytes([254, 254, 0, 0, 254, 205])
     text = (tmp_path / "m.yaml").read_text()
-    assert "image: m.pgm" in text and "occupied_thresh: 0.65" in text and "free_thresh: 0.25" in text
+    assert "image: m.pgm" in text and "mode: trinary" in text and "occupied_thresh: 0.65" in text and "free_thresh: 0.196" in text
 
 
 def test_interrupted_save_keeps_the_old_files_and_leaves_no_temporaries(tmp_path, monkeypatch):
@@ -162,8 +162,9 @@ def test_p2_with_comments_and_maxval_scale_mode(tmp_path):
     grid = maps.load_map(path)
     assert grid.mode == "scale"
     assert grid.occupancy.tolist() == [[100, 1, 0], [100, 0, 60]]
-    path = write_map(tmp_path, image_bytes=text)  # trinary: in-between values are unknown
-    assert maps.load_map(path).occupancy.tolist() == [[100, 0, 0], [100, 0, -1]]
+    # Trinary: in-between values are unknown, and v=12 (p = 0.2) is not below 0.196.
+    path = write_map(tmp_path, image_bytes=text)
+    assert maps.load_map(path).occupancy.tolist() == [[100, -1, 0], [100, 0, -1]]
 
 
 def test_sixteen_bit_pgm(tmp_path):
@@ -186,10 +187,10 @@ def test_png_alpha_rules(tmp_path):
     image = Image.fromarray(pixels, mode="LA")
     # Trinary averages alpha with R, G, B: white transparent shade (3 + 0)/4 -> p 0.25 unknown;
     # black transparent (0 + 0)/4 -> p 1 occupied.
-    path = write_map(tmp_path, image=image, image_name="a.png")
+    path = write_map(tmp_path, pil_image=image, image_name="a.png")
     assert maps.load_map(path).occupancy.tolist() == [[100, -1, 0, 100]]
     # Scale: any transparency is unknown.
-    path = write_map(tmp_path, image=image, image_name="a.png", mode="scale")
+    path = write_map(tmp_path, pil_image=image, image_name="a.png", mode="scale")
     assert maps.load_map(path).occupancy.tolist() == [[100, -1, 0, -1]]
 
 
@@ -197,7 +198,7 @@ def test_rgb_png_uses_the_channel_mean(tmp_path):
     # (255, 0, 0): mean 85, p = 170/255 = 0.667 > 0.65 occupied; (0, 255, 255): mean 170,
     # p = 0.333 unknown; (250, 250, 250): free.
     pixels = np.array([[[255, 0, 0], [0, 255, 255], [250, 250, 250]]], dtype=np.uint8)
-    path = write_map(tmp_path, image=Image.fromarray(pixels, mode="RGB"), image_name="c.png")
+    path = write_map(tmp_path, pil_image=Image.fromarray(pixels, mode="RGB"), image_name="c.png")
     assert maps.load_map(path).occupancy.tolist() == [[100, -1, 0]]
 
 
@@ -300,10 +301,19 @@ def test_rasterize_overlap_and_centre_rules():
     assert set(zip(*np.nonzero(grid.occupied))) == {(r, c) for r in (1, 2) for c in (1, 2, 3)}
     grid = maps.rasterize_polygons([rectangle], [], 0.1, (0, 0, 0.5, 0.4), rule="centre")
     assert set(zip(*np.nonzero(grid.occupied))) == {(r, c) for r in (1, 2) for c in (1, 2)}
-    # Disc at (0.25, 0.25), r 0.07: overlaps the 4 cells around it and none further (the
-    # nearest point of cell (2, 0) is 0.15 away).
+    # Disc at the corner (0.2, 0.2), r 0.07: overlaps the 4 cells around the corner (their
+    # neighbours' nearest points are 0.1 away); no centre (0.0707 away) is inside it.
+    corner = {(1, 1), (1, 2), (2, 1), (2, 2)}
+    grid = maps.rasterize_polygons([], [(0.2, 0.2, 0.07)], 0.1, (0, 0, 0.5, 0.5))
+    assert set(zip(*np.nonzero(grid.occupied))) == corner
+    grid = maps.rasterize_polygons([], [(0.2, 0.2, 0.07)], 0.1, (0, 0, 0.5, 0.5), rule="centre")
+    assert not grid.occupied.any()
+    grid = maps.rasterize_polygons([], [(0.2, 0.2, 0.08)], 0.1, (0, 0, 0.5, 0.5), rule="centre")
+    assert set(zip(*np.nonzero(grid.occupied))) == corner
+    # Disc inside cell (2, 2), r 0.07: reaches its 4 side neighbours (0.05 away), not the
+    # diagonal ones (0.0707 away).
     grid = maps.rasterize_polygons([], [(0.25, 0.25, 0.07)], 0.1, (0, 0, 0.5, 0.5))
-    assert set(zip(*np.nonzero(grid.occupied))) == {(1, 1), (1, 2), (2, 1), (2, 2)}
+    assert set(zip(*np.nonzero(grid.occupied))) == {(2, 2), (1, 2), (3, 2), (2, 1), (2, 3)}
 
 
 def grid_point_errors(resolution, rule, convention):
@@ -317,7 +327,7 @@ def grid_point_errors(resolution, rule, convention):
 def test_grid_to_points_is_unbiased_on_analytic_geometry(resolution, max_bias):
     errors, grid, (polygons, circles) = grid_point_errors(resolution, "overlap", "overlap")
     # Signed distance from the true surfaces, + = in free space. Measured (see docstring):
-    # mean +0.14 mm at 0.05 m, -0.3 mm at 0.02 m.
+    # mean -0.4 mm at 0.05 m, +0.2 mm at 0.02 m; boundary-cell centres +6.3 mm and +3.0 mm.
     assert abs(errors.mean()) < max_bias and abs(np.median(errors)) < max_bias
     assert np.median(np.abs(errors)) < 0.22 * resolution
     assert np.all(np.abs(errors) < 1.2 * resolution)
@@ -375,15 +385,13 @@ def test_raycast_grid_against_hand_computed_ranges():
     sensor = (3.0, 2.2, 0.0)
     angles = np.array([0.0, np.pi / 2, np.pi, -np.pi / 2, np.pi / 6, 3 * np.pi / 4])
     expected = [
-        3.0,                          # east: the pillar's face x = 6.0
+        3.0,                          # east: the pillar's face x = 6.0 (y = 2.2 is in 2.0..2.5)
         5.3,                          # north: y = 7.5
         2.5,                          # west: x = 0.5
         1.7,                          # south: y = 0.5
-        5.3 / math.sin(np.pi / 6),    # 30 deg: north wall before x = 9.5 (x = 12.2 > 9.5?)
+        6.5 / math.cos(np.pi / 6),    # 30 deg: x = 9.5 at y = 5.95 (passes the pillar at 3.93)
         2.5 * math.sqrt(2.0),         # 135 deg: x = 0.5 at y = 4.7
     ]
-    # 30 deg: reaches x = 9.5 at t = 6.5 / cos 30 = 7.51 and y = 7.5 at t = 10.6: east wall.
-    expected[4] = 6.5 / math.cos(np.pi / 6)
     ranges = maps.raycast_grid(grid, sensor, angles, range_max=20.0)
     assert np.allclose(ranges, expected, atol=1e-9)
     # Beyond range_max: no return.
@@ -397,8 +405,10 @@ def test_raycast_grid_against_hand_computed_ranges():
 
 
 def test_raycast_grid_matches_analytic_circle():
-    # A disc of radius 1 at the origin, rasterized at 0.02 m: every beam from (3, 0.3) toward
-    # it stops within one cell diagonal of the analytic intersection.
+    # A disc of radius 1 at the origin, rasterized at 0.02 m (overlap rule, so the cells cover
+    # the disc): every beam from (3, 0.3) that meets the disc stops no later than the analytic
+    # intersection, at a point within one cell diagonal of the circle. (Along the beam the
+    # difference grows as 1 / cos(incidence) toward grazing beams.)
     grid = maps.rasterize_polygons([], [(0.0, 0.0, 1.0)], 0.02, (-2, -2, 4, 2))
     sensor = np.array([3.0, 0.3, np.pi])
     angles = np.linspace(-0.3, 0.3, 61)
@@ -407,8 +417,10 @@ def test_raycast_grid_matches_analytic_circle():
     disc = b ** 2 - (sensor[:2] @ sensor[:2] - 1.0)
     analytic = np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
     ranges = maps.raycast_grid(grid, sensor, angles, 10.0)
-    hit = np.isfinite(analytic) & (analytic < 9)
-    assert np.all(np.abs(ranges[hit] - analytic[hit]) <= 0.02 * math.sqrt(2))
+    hit = np.isfinite(analytic)
+    assert hit.sum() > 30 and np.all(ranges[hit] <= analytic[hit] + 1e-9)
+    ends = sensor[:2] + ranges[hit, None] * d[hit]
+    assert np.all(np.abs(np.hypot(ends[:, 0], ends[:, 1]) - 1.0) <= 0.02 * math.sqrt(2))
 
 
 def paint(rectangles, grid):
@@ -469,8 +481,10 @@ def test_free_spot_keeps_clearance():
     gap = min(x - 0.5, 9.5 - x, y - 0.5, 7.5 - y,
               math.hypot(max(6.0 - x, 0, x - 6.5), max(2.0 - y, 0, y - 2.5)))
     assert gap >= 0.5
-    near = maps.free_spot(grid, 0.3, near=(1.0, 1.0))
-    assert math.isclose(near[0], 0.85) and math.isclose(near[1], 0.85)  # 0.35 m from both walls
+    # Nearest to the room's corner: cell centres are 0.05 + k 0.1; the 0.85 one has 0.35 m
+    # true clearance, 0.329 m counted (centre to wall-cell centre 0.4, minus 0.1 / sqrt 2).
+    near = maps.free_spot(grid, 0.3, near=(0.0, 0.0))
+    assert math.isclose(near[0], 0.85) and math.isclose(near[1], 0.85)
     assert maps.free_spot(grid, 0.5) == (x, y)  # deterministic
     with pytest.raises(MapError, match="no free cell to start in"):
         maps.free_spot(grid, 5.0, source="room.yaml")

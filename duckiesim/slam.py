@@ -1,0 +1,73 @@
+"""A scan-matching front end for mapping: each scan is registered with kiss-icp against the map
+built so far, starting from the previous estimate moved by the wheel odometry. It never sees the
+simulator's true pose (only the start pose it is told, which fixes where the map frame is).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from kiss_icp.mapping import VoxelHashMap
+from kiss_icp.registration import Registration
+
+from duckiesim import se2
+
+
+@dataclass(frozen=True)
+class FrontEndConfig:
+    voxel_size_m: float = 0.05
+    max_points_per_voxel: int = 8
+    max_correspondence_m: float = 0.25
+    kernel_m2: float = 0.002
+    max_iterations: int = 100
+    convergence: float = 1e-5
+    min_points: int = 30
+    keyframe_distance_m: float = 0.1  # add a scan to the map after this much motion ...
+    keyframe_angle_rad: float = 0.1  # ... or this much rotation
+
+
+def _xyz(points_xy: np.ndarray) -> np.ndarray:
+    return np.column_stack([points_xy, np.zeros(len(points_xy))])
+
+
+class ScanMatchingFrontEnd:
+    def __init__(self, base_T_laser: np.ndarray, start_map_T_base: np.ndarray, config: FrontEndConfig = FrontEndConfig()):
+        self.config = config
+        self.base_T_laser = np.asarray(base_T_laser, dtype=float)
+        self.map_T_base = np.asarray(start_map_T_base, dtype=float).copy()
+        self._map = VoxelHashMap(config.voxel_size_m, 1e6, config.max_points_per_voxel)
+        self._registration = Registration(max_num_iterations=config.max_iterations,
+                                          convergence_criterion=config.convergence, max_num_threads=1)
+        self._last_odom: np.ndarray | None = None
+        self._last_keyframe: np.ndarray | None = None
+        self.failed_scans = 0
+
+    def step(self, odom_T_base: np.ndarray, points_laser: np.ndarray) -> np.ndarray:
+        """Register one scan; returns the estimated map_T_base."""
+        config = self.config
+        if self._last_odom is not None:
+            self.map_T_base = se2.compose(self.map_T_base, se2.between(self._last_odom, odom_T_base))
+        self._last_odom = np.asarray(odom_T_base, dtype=float)
+        if len(points_laser) < config.min_points:
+            self.failed_scans += 1
+            return self.map_T_base.copy()
+        guess = se2.compose(self.map_T_base, self.base_T_laser)
+        if not self._map.empty():
+            aligned = self._registration.align_points_to_map(_xyz(points_laser), self._map, se2.to_matrix4(guess),
+                                                             config.max_correspondence_m, config.kernel_m2)
+            map_T_laser = se2.from_matrix(np.asarray(aligned))
+            self.map_T_base = se2.compose(map_T_laser, se2.inverse(self.base_T_laser))
+        else:
+            map_T_laser = guess
+        if self._is_keyframe():
+            self._map.add_points(_xyz(se2.transform_points(map_T_laser, points_laser)))
+            self._last_keyframe = self.map_T_base.copy()
+        return self.map_T_base.copy()
+
+    def _is_keyframe(self) -> bool:
+        if self._last_keyframe is None:
+            return True
+        motion = se2.between(self._last_keyframe, self.map_T_base)
+        return bool(np.hypot(motion[0], motion[1]) >= self.config.keyframe_distance_m
+                    or abs(motion[2]) >= self.config.keyframe_angle_rad)

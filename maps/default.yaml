@@ -1,0 +1,7 @@
+image: default.pgm
+mode: trinary
+resolution: 0.02
+origin: [-5.259999999999998, -4.259999999999998, 0.0]
+negate: 0
+occupied_thresh: 0.65
+free_thresh: 0.196
