@@ -24,7 +24,9 @@ from duckiesim.scan import scan_to_points
 from duckiesim.slam import ScanMatchingFrontEnd
 from duckiesim.world import obstacle_shapes
 
-SEEN_TOLERANCE_M = 0.03  # a true surface point counts as seen if a true-pose return lands this close
+# A true surface point counts as seen if a return within the mapping range, placed with the true
+# pose, lands this close to it.
+SEEN_TOLERANCE_M = 0.03
 
 
 @dataclass(frozen=True)
@@ -32,7 +34,8 @@ class MapConfig:
     resolution: float = 0.02
     poses: str = "slam"  # "slam" | "truth"
     scan_stride: int = 4  # use every this many scans (10 Hz at the default 40 Hz laser)
-    beam_stride: int = 2  # the front end registers every this many beams; the grid takes all
+    max_mapping_range: float = 12.0  # like gmapping's maxUrange: farther returns only clear
+    beam_stride: int = 1  # the front end registers every this many beams (halving lost 0.5 deg of yaw)
 
 
 def _crop(grid: OccupancyGrid, margin_cells: int = 10) -> OccupancyGrid:
@@ -55,7 +58,8 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
     start = setup.world.spawn_map_T_base
     reach = laser.range_max
     mapper = OccupancyMapper(map_config.resolution, (start[0] - reach, start[1] - reach,
-                                                     start[0] + reach, start[1] + reach))
+                                                     start[0] + reach, start[1] + reach),
+                             clearing_range=map_config.max_mapping_range)
     front_end = ScanMatchingFrontEnd(robot.base_T_laser, start)
     beams = slice(None, None, map_config.beam_stride)
     stamps, estimated, truth, hits = [], [], [], []
@@ -80,14 +84,16 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
                     else:
                         map_T_base = frame.map_T_base
                     middle = time.perf_counter()
-                    mapper.integrate(se2.compose(map_T_base, robot.base_T_laser), frame.ranges, laser.angles,
+                    # Grazing returns from far away smear walls: beyond the mapping range, clear only.
+                    mapped = np.where(frame.ranges > map_config.max_mapping_range, np.inf, frame.ranges)
+                    mapper.integrate(se2.compose(map_T_base, robot.base_T_laser), mapped, laser.angles,
                                      laser.range_max, laser.range_min)
                     grid_seconds += time.perf_counter() - middle
                     front_end_seconds += middle - began
                     stamps.append(frame.stamp)
                     estimated.append(map_T_base)
                     truth.append(frame.map_T_base)
-                    hits.append(se2.transform_points(frame.map_T_laser, scan_to_points(frame.ranges, laser.angles)))
+                    hits.append(se2.transform_points(frame.map_T_laser, scan_to_points(mapped, laser.angles)))
                 if driver.finished and not getattr(driver, "keep_running", False):
                     break
         except KeyboardInterrupt:

@@ -6,8 +6,9 @@ Conventions (those of nav_msgs/OccupancyGrid and nav2_map_server):
 - ``origin`` (x, y, yaw) is the pose in ``map`` of the lower-left corner of cell (0, 0); the
   "grid frame" is the frame at that pose, where cell (row, col) spans
   x in [col, col + 1) * resolution and y in [row, row + 1) * resolution.
-- Loading follows nav2_map_server's ``map_io.cpp`` exactly (ROS 1 map_server differs only in
-  scale-mode rounding and in applying ``negate`` to raw maps).
+- Loading follows nav2_map_server's ``map_io.cpp`` exactly. ROS 1 map_server differs in
+  scale mode (99 * ratio truncated, or 1 + 98 * ratio, by version, vs nav2's rint(100 * ratio))
+  and raw mode (it applies ``negate`` and stores any value), and agrees on everything else.
 
 Error messages are one line that names the file, as ``MapError``.
 """
@@ -15,6 +16,7 @@ Error messages are one line that names the file, as ``MapError``.
 from __future__ import annotations
 
 import io
+import json
 import math
 import os
 import re
@@ -72,7 +74,8 @@ class OccupancyGrid:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         object.__setattr__(self, "occupancy", occupancy)
         object.__setattr__(self, "resolution", float(self.resolution))
-        object.__setattr__(self, "origin", (origin[0], origin[1], se2.wrap_angle(origin[2])))
+        yaw = origin[2] if -math.pi <= origin[2] < math.pi else se2.wrap_angle(origin[2])
+        object.__setattr__(self, "origin", (origin[0], origin[1], yaw))  # (wrap is not idempotent)
         object.__setattr__(self, "negate", bool(self.negate))
         object.__setattr__(self, "occupied_thresh", float(self.occupied_thresh))
         object.__setattr__(self, "free_thresh", float(self.free_thresh))
@@ -181,11 +184,10 @@ def load_map(yaml_path, *, require_occupied: bool = False) -> OccupancyGrid:
         raise MapError(
             f"{yaml_path}: thresholds must satisfy 0 <= free_thresh < occupied_thresh <= 1, got "
             f"free_thresh {free_thresh}, occupied_thresh {occupied_thresh}")
-    negate = meta["negate"]
-    if isinstance(negate, bool) or (isinstance(negate, int) and not isinstance(negate, bool)):
-        negate = bool(negate)
-    else:
+    negate = meta["negate"]  # yaml-cpp reads it as an int, else as a bool
+    if not isinstance(negate, (bool, int)):
         raise MapError(f"{yaml_path}: 'negate' must be 0, 1 or a boolean, got {negate!r}")
+    negate = bool(negate)
     mode = meta.get("mode", "trinary")
     if mode not in MODES:
         raise MapError(f"{yaml_path}: unknown mode {mode!r} (expected trinary, scale or raw)")
@@ -282,9 +284,11 @@ def _parse_pgm(data: bytes, path: Path) -> np.ndarray:
             raise MapError(f"{path}: truncated PGM (expected {count} pixel values, found "
                            f"{len(body)})")
         try:
-            values = np.array([int(token) for token in body[:count]], dtype=np.int64)
+            values = np.array(body[:count]).astype(np.int64)
         except ValueError:
             raise MapError(f"{path}: PGM pixel data is not all integers") from None
+        if values.min(initial=0) < 0:
+            raise MapError(f"{path}: PGM pixel data is not all integers >= 0")
     if values.max(initial=0) > maxval:
         raise MapError(f"{path}: PGM pixel value above maxval {maxval}")
     return values.reshape(height, width).astype(np.float64) / maxval
@@ -364,7 +368,10 @@ def save_map(grid: OccupancyGrid, prefix) -> Path:
     file or a yaml that names a missing image.
     """
     prefix = Path(prefix)
-    prefix.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        prefix.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise MapError(f"{prefix}: cannot create the map's folder ({_one_line(error)})") from None
     pixels, alpha = _encode(grid, prefix)
     image = np.flipud(pixels)  # image row 0 is the top of the map
     if grid.mode == "scale":
@@ -381,16 +388,22 @@ def save_map(grid: OccupancyGrid, prefix) -> Path:
         image_bytes = header + np.ascontiguousarray(image, dtype=np.uint8).tobytes()
     yaml_path = prefix.with_name(prefix.name + ".yaml")
     x, y, yaw = grid.origin
+    name = image_path.name
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*", name):
+        name = json.dumps(name)  # a JSON string is a valid YAML double-quoted scalar
     yaml_text = (
-        f"image: {image_path.name}\n"
+        f"image: {name}\n"
         f"mode: {grid.mode}\n"
         f"resolution: {_yaml_float(grid.resolution)}\n"
         f"origin: [{_yaml_float(x)}, {_yaml_float(y)}, {_yaml_float(yaw)}]\n"
         f"negate: {int(grid.negate)}\n"
         f"occupied_thresh: {_yaml_float(grid.occupied_thresh)}\n"
         f"free_thresh: {_yaml_float(grid.free_thresh)}\n")
-    _atomic_write(image_path, image_bytes)
-    _atomic_write(yaml_path, yaml_text.encode())
+    try:
+        _atomic_write(image_path, image_bytes)
+        _atomic_write(yaml_path, yaml_text.encode())
+    except OSError as error:
+        raise MapError(f"{prefix}: cannot write map ({_one_line(error)})") from None
     return yaml_path
 
 
@@ -407,25 +420,25 @@ def _encode(grid: OccupancyGrid, prefix: Path) -> tuple[np.ndarray, np.ndarray |
         target = np.full(values.shape, UNKNOWN, dtype=np.int16)
         target[grid.free] = FREE
         target[grid.occupied] = OCCUPIED
-        table = {}
+        lut = np.zeros(102, dtype=np.uint8)  # index value + 1, for -1..100
         for value, preferred in _SAVER_PIXEL.items():
-            table[value] = _level_for(value, preferred, decoded, grid.negate)
-            if table[value] is None:
+            level = _level_for(value, preferred, decoded, grid.negate)
+            if level is None and np.any(target == value):
                 raise MapError(
                     f"{prefix}: thresholds free {grid.free_thresh} / occupied "
-                    f"{grid.occupied_thresh} leave no grey level for value {value}")
-        lut = np.zeros(102, dtype=np.uint8)  # index value + 1, for -1..100
-        for value, level in table.items():
-            lut[value + 1] = level
+                    f"{grid.occupied_thresh} leave no grey level that reads back as {value}")
+            lut[value + 1] = level or 0
         return lut[target + 1], None
     # Scale: unknown is transparency; each value gets a level that decodes back to it (nav2's own
     # saver writes (100 - v) % grey, which its loader reads back as a different value).
     known = (values >= 0) & (values <= 100)
     lut = np.zeros(101, dtype=np.uint8)
     for value in range(101):
-        level = _level_for(value, round(255 * (100 - value) / 100), decoded, grid.negate)
+        preferred = round(255 * (100 - value) / 100)
+        level = _level_for(value, preferred, decoded, grid.negate)
         if level is None:  # thresholds too close to give every value a level: nearest value
-            level = int(np.argmin(np.abs(decoded - value) * 1000 + np.abs(levels - value)))
+            preferred = 255 - preferred if grid.negate else preferred
+            level = int(np.argmin(np.abs(decoded - value) * 1000 + np.abs(levels - preferred)))
         lut[value] = level
     pixels = np.where(known, lut[np.clip(values, 0, 100)], 128).astype(np.uint8)
     return pixels, np.where(known, 255, 0).astype(np.uint8)
@@ -474,7 +487,8 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 def rasterize_polygons(polygons=(), circles=(), resolution: float = 0.05, bounds=(0, 0, 1, 1), *,
                        rule: str = "overlap") -> OccupancyGrid:
-    """Grid of convex polygons ((K, 2) corners, e.g. oriented boxes) and circles (cx, cy, r).
+    """Grid of convex polygons ((K, 2) corners, e.g. oriented boxes; with 2 corners, a segment
+    that marks the cells it passes through) and circles (cx, cy, r).
 
     ``bounds`` = (x_min, y_min, x_max, y_max) in ``map``; the grid's origin is (x_min, y_min, 0).
     ``rule="overlap"``: a cell is occupied if it overlaps an obstacle with positive area (what a
@@ -595,6 +609,9 @@ def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_
     What remains is zero-mean over walls but constant along each one: a wall along a grid axis
     keeps its sub-cell offset, uniform in +-res/2 (rms res/sqrt(12): 14 mm at 0.05 m, 6 mm at
     0.02 m), which no binary grid can recover. Using the wrong convention costs ~res/2.
+    Grids from ``mapping.OccupancyMapper`` (exact scans from 60 poses) follow "overlap" less
+    the cells that only graze an obstacle, which beams clear: points 4.4 mm inside obstacles at
+    both 0.05 and 0.02 m with its default increments, 1.5 mm with l_free = -0.1.
     """
     if convention not in ("overlap", "centre"):
         raise ValueError(f"convention must be 'overlap' or 'centre', got {convention!r}")

@@ -62,8 +62,8 @@ class RegistrationConfig:
 
     # --- point-to-line Gauss-Newton refinement ---
     refine_max_iterations: int = 10
-    refine_convergence_m: float = 1e-4  # stop when |dxy| + yaw_lever * |dyaw| is below this ...
-    refine_convergence_sigmas: float = 0.5  # ... or below this many of the estimate's stddevs
+    refine_convergence_sigmas: float = 0.2  # stop when a step's Mahalanobis length is below this ...
+    refine_convergence_m: float = 1e-6  # ... or |dxy| + yaw_lever * |dyaw| is below this
     refine_initial_gate_m: float = 0.3  # correspondence gate of the first step; halves each step
     refine_early_stride: int = 3  # steps before the last ones use every this many beams
     normal_neighbors: int = 10  # map points in the PCA that fits each map point's line
@@ -164,7 +164,8 @@ class _Linearization:
     gradient: np.ndarray  # (3,) J^T W r
     range_variance: np.ndarray  # (used,) range noise variance projected on each normal
     map_index: np.ndarray  # (used,) matched map point of each row
-    eigenvalues: np.ndarray  # of the information J^T W J
+    information: np.ndarray  # J^T W J (yaw scaled by the lever)
+    eigenvalues: np.ndarray  # of that information
     eigenvectors: np.ndarray
     constrained: np.ndarray  # (3,) bool, per eigenvector
     inverse: np.ndarray  # pseudo-inverse of the information on the constrained directions
@@ -300,8 +301,9 @@ class ScanToMapRegistration:
             if not fit.constrained.any():
                 step[:] = 0.0
                 break
-            tolerance = config.refine_convergence_sigmas / np.sqrt(fit.eigenvalues[fit.constrained][0])
-            if not early and last_step < max(config.refine_convergence_m, tolerance):
+            # converged once the step is small against the estimate's own uncertainty, in every direction
+            step_sigmas = np.sqrt(max(step @ fit.information @ step, 0.0))
+            if not early and (step_sigmas < config.refine_convergence_sigmas or last_step < config.refine_convergence_m):
                 break
             gate *= 0.5
         if every > 1:  # stopped early: judge on all beams
@@ -344,7 +346,7 @@ class ScanToMapRegistration:
         return _Linearization(
             map_T_laser=map_T_laser, iterations=0, use=use, inlier=inlier, residual=residual,
             jacobian_used=jacobian, weighted_jacobian=weighted, gradient=weighted.T @ residual[use],
-            range_variance=range_variance[use], map_index=index[use], eigenvalues=eigenvalues,
+            range_variance=range_variance[use], map_index=index[use], information=information, eigenvalues=eigenvalues,
             eigenvectors=eigenvectors, constrained=constrained,
             inverse=(basis / eigenvalues[constrained]) @ basis.T)  # pseudo-inverse on the constrained part
 

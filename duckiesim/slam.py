@@ -25,6 +25,9 @@ class FrontEndConfig:
     min_points: int = 30
     keyframe_distance_m: float = 0.1  # add a scan to the map after this much motion ...
     keyframe_angle_rad: float = 0.1  # ... or this much rotation
+    min_relative_information: float = 0.05  # a direction with less (vs the best) keeps odometry
+    normal_beams: int = 8  # normals from the returns this many beams either side (noise: 1 cm)
+    normal_baseline_m: tuple[float, float] = (0.08, 0.5)  # ... if this far apart: one surface
 
 
 def _xyz(points_xy: np.ndarray) -> np.ndarray:
@@ -56,7 +59,8 @@ class ScanMatchingFrontEnd:
         if not self._map.empty():
             aligned = self._registration.align_points_to_map(_xyz(points_laser), self._map, se2.to_matrix4(guess),
                                                              config.max_correspondence_m, config.kernel_m2)
-            map_T_laser = se2.from_matrix(np.asarray(aligned))
+            map_T_laser = self._keep_odometry_where_unconstrained(guess, se2.from_matrix(np.asarray(aligned)),
+                                                                   points_laser)
             self.map_T_base = se2.compose(map_T_laser, se2.inverse(self.base_T_laser))
         else:
             map_T_laser = guess
@@ -64,6 +68,32 @@ class ScanMatchingFrontEnd:
             self._map.add_points(_xyz(se2.transform_points(map_T_laser, points_laser)))
             self._last_keyframe = self.map_T_base.copy()
         return self.map_T_base.copy()
+
+    def _keep_odometry_where_unconstrained(self, guess: np.ndarray, aligned: np.ndarray,
+                                           points_laser: np.ndarray) -> np.ndarray:
+        """Apply the registration's correction only along directions the scan's geometry fixes.
+
+        In a corridor point-to-point ICP slides freely along the axis (it drifted metres here);
+        there the odometry is the better guess. The scan's point-to-line information, with normals
+        from neighbouring beams, tells which directions are constrained.
+        """
+        config = self.config
+        points = se2.transform_points(aligned, points_laser)
+        k = config.normal_beams
+        tangent = points[2 * k:] - points[:-2 * k]
+        length = np.hypot(tangent[:, 0], tangent[:, 1])
+        same = (length > config.normal_baseline_m[0]) & (length < config.normal_baseline_m[1])
+        if same.sum() < config.min_points:
+            return guess
+        normal = np.column_stack([-tangent[same, 1], tangent[same, 0]]) / length[same, None]
+        lever = points[k:-k][same] - aligned[:2]  # rotation about the laser (yaw in metres at 1 m)
+        jacobian = np.column_stack([normal, normal[:, 1] * lever[:, 0] - normal[:, 0] * lever[:, 1]])
+        values, vectors = np.linalg.eigh(jacobian.T @ jacobian)
+        constrained = vectors[:, values >= self.config.min_relative_information * values[-1]]
+        correction = aligned - guess
+        correction[2] = se2.wrap_angle(correction[2])
+        kept = constrained @ (constrained.T @ correction)
+        return np.array([guess[0] + kept[0], guess[1] + kept[1], se2.wrap_angle(guess[2] + kept[2])])
 
     def _is_keyframe(self) -> bool:
         if self._last_keyframe is None:

@@ -98,6 +98,14 @@ def test_saved_trinary_pgm_uses_map_saver_pixels(tmp_path):
     assert "image: m.pgm" in text and "mode: trinary" in text and "occupied_thresh: 0.65" in text and "free_thresh: 0.196" in text
 
 
+def test_save_names_with_spaces_and_unwritable_folders(tmp_path):
+    grid = OccupancyGrid(np.array([[100, 0]], dtype=np.int8), 0.05)
+    assert maps.load_map(maps.save_map(grid, tmp_path / "my map: v2")) == grid
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(MapError, match="cannot"):
+        maps.save_map(grid, tmp_path / "file" / "m")
+
+
 def test_interrupted_save_keeps_the_old_files_and_leaves_no_temporaries(tmp_path, monkeypatch):
     old = OccupancyGrid(np.full((4, 4), 100, dtype=np.int8), 0.05)
     maps.save_map(old, tmp_path / "m")
@@ -248,6 +256,7 @@ def test_bad_yaml_raises_map_error_naming_the_file(tmp_path, case, meta, image_b
     ("P5 without raster", b"P5\n4 4\n255", "truncated"),
     ("truncated P2", b"P2\n3 3\n255\n1 2 3\n", "truncated"),
     ("bad P2 value", b"P2\n2 1\n255\n1 x\n", "integers"),
+    ("negative P2 value", b"P2\n2 1\n255\n1 -4\n", "integers"),
     ("bad header", b"P5\nfour 4\n255\n" + bytes(16), "header"),
     ("value above maxval", p5(2, 1, bytes([9, 200]), maxval=100), "maxval"),
     ("not an image", b"hello, I am a text file\n", "not a readable image"),

@@ -229,10 +229,12 @@ def test_unbiased_and_consistent(room, kind):
     assert all(constrained)
 
 
-@pytest.mark.parametrize("kind", ["exact", "grid-0.05"])
-def test_corridor_axis_is_unconstrained(kind):
+@pytest.mark.parametrize("kind, leak", [("exact", 1e-9), ("grid-0.05", 1e-3)])
+def test_corridor_axis_is_unconstrained(kind, leak):
     """Two long walls: no information along the axis (huge variance there, the guess kept), while
-    across it and in yaw the scan is as precise as anywhere."""
+    across it and in yaw the scan is as precise as anywhere. On a noisy map the unconstrained
+    direction is found a little tilted (the map's walls look locally tilted), so a trace of
+    information leaks onto the axis: `leak` bounds it relative to the across information."""
     corridor = corridor_world()
     rng = np.random.default_rng(3)
     registration = build(corridor, kind, rng)
@@ -243,8 +245,8 @@ def test_corridor_axis_is_unconstrained(kind):
         assert result.success, result.reason
         assert result.num_unconstrained == 1
         information, covariance = result.information, result.covariance
-        assert abs(information[0, 0]) <= 1e-6 * information[1, 1]  # nothing along the axis
-        assert np.all(np.abs(information[0, 1:]) <= 1e-6 * np.sqrt(information[0, 0] + information[1, 1] * information[2, 2]))
+        assert np.linalg.matrix_rank(information, tol=1e-9 * information[1, 1]) == 2
+        assert information[0, 0] <= leak * information[1, 1]  # (next to) nothing along the axis
         assert covariance[0, 0] >= 1e4
         across = covariance[1:, 1:] - np.outer(covariance[1:, 0], covariance[0, 1:]) / covariance[0, 0]
         assert np.sqrt(across[0, 0]) < 0.005 and np.sqrt(across[1, 1]) < np.deg2rad(0.2)
