@@ -101,6 +101,8 @@ class EkfIcpLocalizer:
             self.rejected += 1
             return False, result
         self.state, self.cov = update.state, update.cov
+        if self.method == "ekf-icp":
+            self.cov = _floor_covariance(self.cov, information)
         self.applied += 1
         return True, result
 
@@ -130,6 +132,28 @@ class EkfIcpLocalizer:
                 "corrections_skipped_by_reason": dict(sorted(self.skipped.items()))}
 
 
+def _floor_covariance(cov: np.ndarray, information: np.ndarray) -> np.ndarray:
+    """Keep the posterior no more certain than one scan's registration, in the directions it measures.
+
+    Most of a registration's error comes from the map (a wall's sub-cell offset), and that error is
+    the same for every scan that sees the same walls: fusing 40 scans a second as if independent
+    would shrink the covariance far below the true error (a NEES in the hundreds here). Perfectly
+    correlated measurements add no knowledge, so one scan's covariance is the floor.
+    """
+    values, vectors = np.linalg.eigh(information)
+    measured = values > 1e-9 * max(values[-1], 1e-300)
+    if not measured.any():
+        return cov
+    basis = vectors[:, measured]
+    measurement_cov = np.diag(1.0 / values[measured])  # in the measured basis
+    deficit = measurement_cov - basis.T @ cov @ basis
+    deficit_values, deficit_vectors = np.linalg.eigh(0.5 * (deficit + deficit.T))
+    positive = np.clip(deficit_values, 0.0, None)
+    raised = basis @ (deficit_vectors * positive) @ deficit_vectors.T @ basis.T
+    result = cov + raised
+    return 0.5 * (result + result.T)
+
+
 def load_localization_map(map_path: str | None, world):
     """The map the localizer matches against: ``--map``, else the world's shipped map, else (for a
     world without one) a grid rasterized from the world's true geometry. Returns (grid, label)."""
@@ -150,9 +174,12 @@ def load_localization_map(map_path: str | None, world):
 def make_localizer(config, robot, world) -> EkfIcpLocalizer:
     from duckiesim.maps import grid_to_points
 
-    grid, _ = load_localization_map(config.map, world)
+    grid, label = load_localization_map(config.map, world)
+    # a grid built from laser scans has its surfaces about one range stddev toward free space
+    offset = robot.laser.noise_stddev if label != "rasterized from the world's geometry" else 0.0
     registration = RegistrationConfig(range_noise_stddev_m=max(robot.laser.noise_stddev, 1e-4),
                                       map_resolution_m=grid.resolution)
     initial = world.spawn_map_T_base if config.initial_pose is None else np.array(config.initial_pose, dtype=float)
-    return EkfIcpLocalizer(config.localizer, config.localization, robot, grid_to_points(grid), registration,
+    return EkfIcpLocalizer(config.localizer, config.localization, robot,
+                           grid_to_points(grid, surface_offset_m=offset), registration,
                            initial, initial_odom_T_base=np.zeros(3))

@@ -130,7 +130,8 @@ class OccupancyGrid:
 
     def world_to_cell(self, points_map) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the cells holding (N, 2) map points; may lie outside the grid."""
-        grid_points = se2.transform_points(se2.inverse(self.origin), np.reshape(points_map, (-1, 2)))
+        points_map = np.reshape(points_map, (-1, 2))
+        grid_points = se2.transform_points(se2.inverse(self.origin), points_map)
         cells = np.floor(grid_points / self.resolution).astype(np.int64)
         return cells[:, 1], cells[:, 0]
 
@@ -588,7 +589,7 @@ def signed_distance(points, polygons=(), circles=()) -> np.ndarray:
 
 
 def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_per_face: int = 1,
-                   normal_sigma_cells: float = 1.5) -> np.ndarray:
+                   normal_sigma_cells: float = 1.5, surface_offset_m: float = 0.0) -> np.ndarray:
     """(N, 2) map-frame points on the obstacle surfaces seen from free space, for scan matching.
 
     One point (or ``samples_per_face``) per face between an occupied cell and a free neighbour,
@@ -615,6 +616,7 @@ def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_
     """
     if convention not in ("overlap", "centre"):
         raise ValueError(f"convention must be 'overlap' or 'centre', got {convention!r}")
+    # surface_offset_m: extra shift into the obstacle along the surface normal (see below)
     occupied, free = grid.occupied, grid.free
     # Faces in grid-cell units (cell (r, c) spans u in [c, c+1), v in [r, r+1)): midpoint, the
     # axis the face runs along, and the indices of the occupied and free cells it separates.
@@ -654,6 +656,11 @@ def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_
             usable = (norm[:, 0] > 1e-6) & ((g * axis_normal).sum(axis=1) > 0)
             normal = np.where(usable[:, None], g / np.maximum(norm, 1e-12), axis_normal)
             mid = mid - 0.5 * np.abs(normal).sum(axis=1, keepdims=True) * normal
+        else:
+            normal = axis_normal
+        # Laser-built grids: noisy returns in front of a surface mark the cells in front of it, so
+        # the boundary stands about one range-noise stddev toward free space; move it back.
+        mid = mid - (surface_offset_m / grid.resolution) * normal
         points.append(mid)
         directions.append(np.tile([0.0, 1.0] if vertical else [1.0, 0.0], (len(mid), 1)))
     if not points:
@@ -661,7 +668,8 @@ def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_
     points, directions = np.vstack(points), np.vstack(directions)
     if samples_per_face > 1:  # spread samples along each face, still one cell long in total
         offsets = (np.arange(samples_per_face) + 0.5) / samples_per_face - 0.5
-        points = (points[:, None, :] + offsets[None, :, None] * directions[:, None, :]).reshape(-1, 2)
+        points = points[:, None, :] + offsets[None, :, None] * directions[:, None, :]
+        points = points.reshape(-1, 2)
     return se2.transform_points(grid.origin, points * grid.resolution)
 
 
@@ -740,7 +748,8 @@ def occupied_rectangles(grid: OccupancyGrid) -> np.ndarray:
     return rectangles
 
 
-def free_spot(grid: OccupancyGrid, clearance_m: float, *, near=None, source="map") -> tuple[float, float]:
+def free_spot(grid: OccupancyGrid, clearance_m: float, *, near=None,
+              source="map") -> tuple[float, float]:
     """A free position at least ``clearance_m`` from every occupied or unknown cell.
 
     Without ``near``: the most open spot (largest clearance; ties go to the first cell in row

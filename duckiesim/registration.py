@@ -34,6 +34,7 @@ from duckiesim import se2
 from duckiesim.errors import ConfigError
 
 FINE_STAGE_MODES = ("always", "after-coarse", "never")
+DEBIAS = 0
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,7 @@ class _Linearization:
     range_variance: np.ndarray  # (used,) range noise variance projected on each normal
     map_index: np.ndarray  # (used,) matched map point of each row
     information: np.ndarray  # J^T W J (yaw scaled by the lever)
+    fake_information: np.ndarray  # the part of it that the map normals' noise alone would give
     eigenvalues: np.ndarray  # of that information
     eigenvectors: np.ndarray
     constrained: np.ndarray  # (3,) bool, per eigenvector
@@ -188,8 +190,11 @@ class ScanToMapRegistration:
             raise ConfigError(f"registration: the map has only {len(map_points)} valid points")
         self.config = config
         self.map_points = map_points
-        self._tree = cKDTree(map_points, balanced_tree=False)
-        self._surface = surface = _fit_map_surface(self._tree, map_points, config)
+        self._surface = surface = _fit_map_surface(cKDTree(map_points), map_points, config)
+        # correspondences are searched among the fitted surface points, not the raw samples: the
+        # sample nearest to a scan point is the one whose error leans towards it, which would pull
+        # every residual towards zero and make the result look more certain than it is
+        self._tree = cKDTree(surface.point, balanced_tree=False)
         self.map_normals, self.map_is_line = surface.normal, surface.is_line
         self._normal_variance = surface.normal_variance
         # each map point's line as (nx, ny, n . q): residual = n . p - n . q
@@ -343,7 +348,7 @@ class ScanToMapRegistration:
         fake = (tangent_jacobian * (weight * self._normal_variance[index[use]])[:, None]).T @ tangent_jacobian
         eigenvalues, eigenvectors, constrained = self._constrained_directions(information, fake)
         basis = eigenvectors[:, constrained]
-        return _Linearization(
+        return _Linearization(fake_information=fake,
             map_T_laser=map_T_laser, iterations=0, use=use, inlier=inlier, residual=residual,
             jacobian_used=jacobian, weighted_jacobian=weighted, gradient=weighted.T @ residual[use],
             range_variance=range_variance[use], map_index=index[use], information=information, eigenvalues=eigenvalues,
@@ -407,12 +412,21 @@ class ScanToMapRegistration:
             contribution = (weighted[:, None, :] * leverage[..., None]).reshape(-1, 3)
             summed = np.stack([np.bincount(group, weights=contribution[:, k]) for k in range(3)], axis=1)
             meat += config.map_surface_stddev ** 2 * summed.T @ summed
-        covariance = fit.inverse @ meat @ fit.inverse
-        # information: the inverse of that covariance on the constrained directions, zero elsewhere
         basis = fit.eigenvectors[:, fit.constrained]
         weak = fit.eigenvectors[:, ~fit.constrained]
-        information = basis @ np.linalg.inv(basis.T @ covariance @ basis) @ basis.T
-        covariance = covariance + config.unconstrained_variance * weak @ weak.T
+        hessian = basis.T @ fit.information @ basis
+        meat = basis.T @ meat @ basis
+        if DEBIAS:
+            fake = basis.T @ fit.fake_information @ basis
+            if np.linalg.eigvalsh(hessian - fake)[0] > 0.1 * np.linalg.eigvalsh(hessian)[0]:
+                hessian = hessian - fake
+                if DEBIAS > 1:
+                    meat = meat - fake
+        inverse = np.linalg.inv(hessian)
+        covariance_c = inverse @ meat @ inverse
+        # information: the inverse of that covariance on the constrained directions, zero elsewhere
+        information = basis @ np.linalg.inv(covariance_c) @ basis.T
+        covariance = basis @ covariance_c @ basis.T + config.unconstrained_variance * weak @ weak.T
         # along unconstrained directions the estimate keeps the guess
         lever = config.yaw_lever_m
         pose = fit.map_T_laser

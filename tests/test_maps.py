@@ -83,7 +83,8 @@ def test_save_load_round_trip_is_identical(tmp_path, kwargs):
     assert loaded == grid
     assert np.array_equal(loaded.occupancy, grid.occupancy)
     expected_image = "map.png" if kwargs["mode"] == "scale" else "map.pgm"
-    assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == sorted(["map.yaml", expected_image])
+    written = sorted(p.name for p in (tmp_path / "sub").iterdir())
+    assert written == sorted(["map.yaml", expected_image])
 
 
 def test_saved_trinary_pgm_uses_map_saver_pixels(tmp_path):
@@ -95,7 +96,8 @@ def test_saved_trinary_pgm_uses_map_saver_pixels(tmp_path):
     # Image row 0 is the TOP of the map (grid row 1); occupied 0, free 254, unknown 205.
     assert data[-6:] == bytes([254, 254, 0, 0, 254, 205])
     text = (tmp_path / "m.yaml").read_text()
-    assert "image: m.pgm" in text and "mode: trinary" in text and "occupied_thresh: 0.65" in text and "free_thresh: 0.196" in text
+    for line in ("image: m.pgm", "mode: trinary", "occupied_thresh: 0.65", "free_thresh: 0.196"):
+        assert line in text.splitlines()
 
 
 def test_save_names_with_spaces_and_unwritable_folders(tmp_path):
@@ -449,7 +451,7 @@ def test_occupied_rectangles_cover_exactly():
     grid = OccupancyGrid(occupancy, 0.05, origin=(-1.0, 2.0, 0.0))
     rectangles = maps.occupied_rectangles(grid)
     assert np.array_equal(paint(rectangles, grid), grid.occupied.astype(np.int32))
-    assert np.all(rectangles[:, 2] > rectangles[:, 0]) and np.all(rectangles[:, 3] > rectangles[:, 1])
+    assert np.all(rectangles[:, 2:] > rectangles[:, :2])
     # The solid block is merged: a 20 x 20 run block gives far fewer rectangles than cells.
     assert len(rectangles) < grid.occupied.sum() / 2
     # Rotated origin: rectangles are in the grid frame.
