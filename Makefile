@@ -28,3 +28,7 @@ bench: $(STAMP)
 
 clean:
 	rm -rf out
+
+# Rebuild the shipped maps from the shipped worlds (slam poses, deterministic).
+maps: $(STAMP)
+	for world in default corridor office; do $(BIN)/duckiesim map --world $$world --out maps/$$world --no-progress; done

@@ -34,7 +34,6 @@ from duckiesim import se2
 from duckiesim.errors import ConfigError
 
 FINE_STAGE_MODES = ("always", "after-coarse", "never")
-DEBIAS = 0
 
 
 @dataclass(frozen=True)
@@ -63,7 +62,7 @@ class RegistrationConfig:
 
     # --- point-to-line Gauss-Newton refinement ---
     refine_max_iterations: int = 10
-    refine_convergence_sigmas: float = 0.2  # stop when a step's Mahalanobis length is below this ...
+    refine_convergence_sigmas: float = 0.5  # stop when a step's Mahalanobis length is below this ...
     refine_convergence_m: float = 1e-6  # ... or |dxy| + yaw_lever * |dyaw| is below this
     refine_initial_gate_m: float = 0.3  # correspondence gate of the first step; halves each step
     refine_early_stride: int = 3  # steps before the last ones use every this many beams
@@ -166,7 +165,6 @@ class _Linearization:
     range_variance: np.ndarray  # (used,) range noise variance projected on each normal
     map_index: np.ndarray  # (used,) matched map point of each row
     information: np.ndarray  # J^T W J (yaw scaled by the lever)
-    fake_information: np.ndarray  # the part of it that the map normals' noise alone would give
     eigenvalues: np.ndarray  # of that information
     eigenvectors: np.ndarray
     constrained: np.ndarray  # (3,) bool, per eigenvector
@@ -208,6 +206,13 @@ class ScanToMapRegistration:
         self._residual_gate2 = config.inlier_residual_sigmas ** 2
         self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
         self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
+        # a sample's error moves the surface along the sample's own normal (one normal per error
+        # group): it reaches a residual through n_i . n_sample (normals' signs are arbitrary)
+        _, first = np.unique(self._map_groups, return_index=True)
+        self._num_groups = len(first)
+        group_normal = surface.normal[first][self._map_groups]
+        self._signed_leverage = surface.leverage * np.einsum(
+            "md,mkd->mk", surface.normal, group_normal[surface.neighbours])
         self._coarse_map = _voxel_map(
             _voxel_down_sample(map_points, config.coarse_map_voxel_m), config.coarse_voxel_size_m, config
         )
@@ -348,7 +353,7 @@ class ScanToMapRegistration:
         fake = (tangent_jacobian * (weight * self._normal_variance[index[use]])[:, None]).T @ tangent_jacobian
         eigenvalues, eigenvectors, constrained = self._constrained_directions(information, fake)
         basis = eigenvectors[:, constrained]
-        return _Linearization(fake_information=fake,
+        return _Linearization(
             map_T_laser=map_T_laser, iterations=0, use=use, inlier=inlier, residual=residual,
             jacobian_used=jacobian, weighted_jacobian=weighted, gradient=weighted.T @ residual[use],
             range_variance=range_variance[use], map_index=index[use], information=information, eigenvalues=eigenvalues,
@@ -406,27 +411,23 @@ class ScanToMapRegistration:
         if config.map_surface_stddev > 0:
             # each used row's surface point is a weighted sum of map samples' errors: gather the
             # rows' w_i J_i per map sample (or per correlation cell), then sum the outer products
-            leverage = self._surface.leverage[fit.map_index]  # (used, k)
-            samples = self._map_groups[self._surface.neighbours[fit.map_index]].ravel()
-            _, group = np.unique(samples, return_inverse=True)
+            leverage = self._signed_leverage[fit.map_index]  # (used, k)
+            group = self._map_groups[self._surface.neighbours[fit.map_index]].ravel()
+            size = self._num_groups
+            if size > 4 * len(group):  # a big map: renumber the groups in reach
+                _, group = np.unique(group, return_inverse=True)
+                size = int(group.max()) + 1
             contribution = (weighted[:, None, :] * leverage[..., None]).reshape(-1, 3)
-            summed = np.stack([np.bincount(group, weights=contribution[:, k]) for k in range(3)], axis=1)
+            summed = np.stack([np.bincount(group, weights=contribution[:, k], minlength=size) for k in range(3)], axis=1)
             meat += config.map_surface_stddev ** 2 * summed.T @ summed
         basis = fit.eigenvectors[:, fit.constrained]
         weak = fit.eigenvectors[:, ~fit.constrained]
-        hessian = basis.T @ fit.information @ basis
-        meat = basis.T @ meat @ basis
-        if DEBIAS:
-            fake = basis.T @ fit.fake_information @ basis
-            if np.linalg.eigvalsh(hessian - fake)[0] > 0.1 * np.linalg.eigvalsh(hessian)[0]:
-                hessian = hessian - fake
-                if DEBIAS > 1:
-                    meat = meat - fake
-        inverse = np.linalg.inv(hessian)
-        covariance_c = inverse @ meat @ inverse
-        # information: the inverse of that covariance on the constrained directions, zero elsewhere
-        information = basis @ np.linalg.inv(covariance_c) @ basis.T
-        covariance = basis @ covariance_c @ basis.T + config.unconstrained_variance * weak @ weak.T
+        # on the constrained directions: covariance H^-1 M H^-1, information its inverse; along
+        # the others: zero information, huge variance
+        inverse = np.diag(1.0 / fit.eigenvalues[fit.constrained])
+        constrained_covariance = inverse @ (basis.T @ meat @ basis) @ inverse
+        information = basis @ np.linalg.inv(constrained_covariance) @ basis.T
+        covariance = basis @ constrained_covariance @ basis.T + config.unconstrained_variance * weak @ weak.T
         # along unconstrained directions the estimate keeps the guess
         lever = config.yaw_lever_m
         pose = fit.map_T_laser

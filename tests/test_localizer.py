@@ -1,0 +1,68 @@
+"""The localizer against ground truth on short runs, and its handling of bad scans."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from duckiesim.config import RunConfig
+from duckiesim.metrics import trajectory_errors
+from duckiesim.run import execute, prepare
+
+
+def _run(**overrides):
+    setup = prepare(RunConfig(localizer="ekf-icp", **overrides))
+    log, interrupted, _ = execute(setup, progress=False)
+    assert not interrupted
+    return setup, log
+
+
+def test_tracks_figure8_within_centimetres_on_the_shipped_map():
+    setup, log = _run(duration=15.0)
+    errors = trajectory_errors(np.array(log.map_T_base), np.array(log.estimates))
+    assert np.sqrt(np.mean(errors.position_error_m ** 2)) < 0.015
+    assert errors.position_error_m.max() < 0.05
+    assert np.degrees(np.sqrt(np.mean(errors.yaw_error_rad ** 2))) < 0.5
+    assert setup.localizer.applied > 0.9 * len(log.stamps)
+
+
+def test_converges_from_a_wrong_initial_pose():
+    setup, log = _run(duration=4.0, initial_pose=(0.3 * np.cos(0.7), 0.3 * np.sin(0.7), np.radians(10)))
+    errors = trajectory_errors(np.array(log.map_T_base), np.array(log.estimates))
+    stamps = np.array(log.stamps)
+    # told 0.3 m / 10 deg away from the truth: the first correction's coarse stage pulls it in
+    assert np.all(errors.position_error_m[stamps >= 2.0] < 0.03)
+
+
+def test_scans_without_valid_beams_are_skipped_and_counted():
+    setup = prepare(RunConfig(localizer="ekf-icp", duration=2.0))
+    original = setup.simulation.lidar.scan
+
+    def broken_scan(data, world_T_laser):
+        ranges = original(data, world_T_laser)
+        return np.full_like(ranges, np.nan) if setup.simulation.time % 0.5 < 0.2 else ranges
+
+    setup.simulation.lidar.scan = broken_scan
+    log, _, _ = execute(setup, progress=False)
+    counters = setup.localizer.counters()
+    assert counters["corrections_skipped"] > 10 and counters["corrections_applied"] > 10
+    assert len(log.estimates) == len(log.stamps) and np.isfinite(np.array(log.estimates)).all()
+    errors = trajectory_errors(np.array(log.map_T_base), np.array(log.estimates))
+    assert errors.position_error_m.max() < 0.05
+
+
+def test_a_map_of_another_world_is_not_trusted():
+    from duckiesim import resources
+
+    setup, log = _run(duration=3.0, map=str(resources.maps_dir() / "corridor.yaml"))
+    counters = setup.localizer.counters()
+    assert counters["corrections_applied"] < 0.5 * len(log.stamps)
+
+
+def test_seed_method_runs_beside_it():
+    setup = prepare(RunConfig(localizer="ekf-icp-seed", duration=3.0))
+    log, _, _ = execute(setup, progress=False)
+    assert len(log.estimates) == len(log.stamps)
+    errors = trajectory_errors(np.array(log.map_T_base), np.array(log.estimates))
+    assert errors.position_error_m.max() < 0.1  # trusts ICP (R << Q = I): close, not consistent
+    assert setup.localizer.counters()["corrections_applied"] > 0
