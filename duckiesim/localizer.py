@@ -165,6 +165,8 @@ def load_localization_map(map_path: str | None, world):
 
     if map_path is not None:
         return load_map(map_path, require_occupied=True), str(map_path)
+    if Path(world.source).suffix in (".yaml", ".yml"):  # a world made from a map: that map
+        return load_map(world.source, require_occupied=True), world.source
     shipped = resources.maps_dir() / f"{world.name}.yaml"
     if Path(world.source).resolve().parent == resources.worlds_dir().resolve() and shipped.is_file():
         return load_map(shipped, require_occupied=True), str(shipped)

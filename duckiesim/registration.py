@@ -7,14 +7,21 @@ plus the numbers needed to judge it (inlier share, RMS residual, conditioning).
 
 Stages, each only as strong as needed:
 1. kiss-icp point-to-point alignment against a coarse (~1 m voxel) static map, only when the
-   predicted uncertainty is large, and (optionally) against a fine (~0.1 m voxel) one;
-2. a few vectorized point-to-line Gauss-Newton steps against the map points, whose line normals
-   were fitted once per map (PCA of the nearest map points);
-3. a closed-form covariance from the linearized point-to-line problem. The map's own surface error
-   is shared by every beam that lands on the same stretch of map, which the covariance accounts for
-   (a sandwich form, in the spirit of Censi's ICP covariance), so it is not overconfident when many
-   beams hit the same map points. Directions the scan does not constrain (a corridor's axis) get
-   zero information and a huge variance, and the estimate keeps the guess along them.
+   predicted uncertainty is large (or unknown), and optionally against a fine (~0.1 m voxel) one
+   (off by default: the next stage converges from the coarse result on its own);
+2. a few vectorized point-to-line Gauss-Newton steps: one nearest-neighbour query a step against
+   the map's local surface, fitted once per map (PCA frame + least-squares parabola through the
+   nearest map points at every map point: a surface point, its normal, and how it depends on the
+   samples' errors);
+3. a closed-form covariance of the linearized estimate, H^-1 M H^-1, where H = sum J^T J / sigma^2
+   and M holds each beam's range noise plus the map's surface error, propagated through the
+   surface fit and shared by every beam that lands on the same map samples (in the spirit of
+   Censi's ICP covariance): many beams on one stretch of map do not make the result overconfident.
+   Directions the scan does not constrain (a corridor's axis) get zero information and a huge
+   variance, and the estimate keeps the guess along them.
+
+The map error is one realization for the whole run: it is inside each scan's covariance, but two
+scans that see the same stretch of map share it, so their errors are correlated.
 
 ``get_registration(config, map_points_xy)`` builds all per-map structures once; ``register`` is the
 per-scan call and never raises on bad data: it returns a failed result with a reason.
@@ -100,6 +107,9 @@ class RegistrationConfig:
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
+            number = isinstance(value, (int, float, np.number)) and not isinstance(value, bool)
+            if "float" in str(field.type) and value is not None and not number:
+                raise ConfigError(f"registration.{field.name}: {value!r} is not a number")
             if field.type in ("bool", bool):
                 if not isinstance(value, bool):
                     raise ConfigError(f"registration.{field.name}: {value!r} must be true or false")
@@ -201,18 +211,16 @@ class ScanToMapRegistration:
         # variance of each surface point's offset: the map samples' errors through the fit (all
         # the same error when they share a correlation cell)
         shared = config.map_error_correlation_m > 0
-        leverage2 = 1.0 if shared else (surface.leverage ** 2).sum(axis=1)
+        leverage2 = np.ones(len(map_points)) if shared else (surface.leverage ** 2).sum(axis=1)
         self._map_variance = config.map_surface_stddev ** 2 * leverage2 + 1e-12
         self._residual_gate2 = config.inlier_residual_sigmas ** 2
         self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
         self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
-        # a sample's error moves the surface along the sample's own normal (one normal per error
-        # group): it reaches a residual through n_i . n_sample (normals' signs are arbitrary)
-        _, first = np.unique(self._map_groups, return_index=True)
-        self._num_groups = len(first)
-        group_normal = surface.normal[first][self._map_groups]
+        self._num_groups = int(self._map_groups.max()) + 1
+        # an independent sample error moves the sample along its own normal, so it reaches the
+        # surface at map point m through n_m . n_sample (the normals' signs are arbitrary)
         self._signed_leverage = surface.leverage * np.einsum(
-            "md,mkd->mk", surface.normal, group_normal[surface.neighbours])
+            "md,mkd->mk", surface.normal, surface.normal[surface.neighbours])
         self._coarse_map = _voxel_map(
             _voxel_down_sample(map_points, config.coarse_map_voxel_m), config.coarse_voxel_size_m, config
         )
@@ -313,7 +321,7 @@ class ScanToMapRegistration:
                 break
             # converged once the step is small against the estimate's own uncertainty, in every direction
             step_sigmas = np.sqrt(max(step @ fit.information @ step, 0.0))
-            if not early and (step_sigmas < config.refine_convergence_sigmas or last_step < config.refine_convergence_m):
+            if final and (step_sigmas < config.refine_convergence_sigmas or last_step < config.refine_convergence_m):
                 break
             gate *= 0.5
         if every > 1:  # stopped early: judge on all beams
@@ -409,17 +417,7 @@ class ScanToMapRegistration:
         weighted = fit.weighted_jacobian
         meat = (weighted * fit.range_variance[:, None]).T @ weighted
         if config.map_surface_stddev > 0:
-            # each used row's surface point is a weighted sum of map samples' errors: gather the
-            # rows' w_i J_i per map sample (or per correlation cell), then sum the outer products
-            leverage = self._signed_leverage[fit.map_index]  # (used, k)
-            group = self._map_groups[self._surface.neighbours[fit.map_index]].ravel()
-            size = self._num_groups
-            if size > 4 * len(group):  # a big map: renumber the groups in reach
-                _, group = np.unique(group, return_inverse=True)
-                size = int(group.max()) + 1
-            contribution = (weighted[:, None, :] * leverage[..., None]).reshape(-1, 3)
-            summed = np.stack([np.bincount(group, weights=contribution[:, k], minlength=size) for k in range(3)], axis=1)
-            meat += config.map_surface_stddev ** 2 * summed.T @ summed
+            meat += config.map_surface_stddev ** 2 * self._map_error_meat(fit)
         basis = fit.eigenvectors[:, fit.constrained]
         weak = fit.eigenvectors[:, ~fit.constrained]
         # on the constrained directions: covariance H^-1 M H^-1, information its inverse; along
@@ -439,6 +437,33 @@ class ScanToMapRegistration:
         covariance = covariance * np.outer(scale, scale)
         information = information / np.outer(scale, scale)
         return 0.5 * (covariance + covariance.T), 0.5 * (information + information.T), pose
+
+    def _map_error_meat(self, fit: _Linearization) -> np.ndarray:
+        """sum over map errors e of (d g / d e)(d g / d e)^T per unit variance, g = sum_i w_i J_i r_i.
+
+        Each used row's surface point is a weighted sum (the leverage) of its map samples' errors.
+        Independent samples (no correlation cell): each moves along its own normal. Samples in one
+        correlation cell: all share one 2D shift d, which reaches row i through n_i . d.
+        """
+        weighted = fit.weighted_jacobian
+        group = self._map_groups[self._surface.neighbours[fit.map_index]].ravel()
+        size = self._num_groups
+        if size > 4 * len(group):  # a big map: renumber the groups in reach
+            _, group = np.unique(group, return_inverse=True)
+            size = int(group.max()) + 1
+        if self.config.map_error_correlation_m > 0:
+            leverage = self._surface.leverage[fit.map_index]  # (used, k)
+            normal = self.map_normals[fit.map_index]
+            parts = [weighted * normal[:, axis, None] for axis in range(2)]
+        else:
+            leverage = self._signed_leverage[fit.map_index]
+            parts = [weighted]
+        meat = np.zeros((3, 3))
+        for part in parts:
+            contribution = (part[:, None, :] * leverage[..., None]).reshape(-1, 3)
+            summed = np.stack([np.bincount(group, weights=contribution[:, k], minlength=size) for k in range(3)], axis=1)
+            meat += summed.T @ summed
+        return meat
 
     def _failed(self, reason, guess, num_points, **fields) -> RegistrationResult:
         defaults = dict(inlier_share=0.0, rms_residual_m=float("inf"), num_correspondences=0, iterations=0,
@@ -498,19 +523,20 @@ def _fit_map_surface(tree: cKDTree, map_points: np.ndarray, config: Registration
     degree = 2 if config.smooth_map_surface else 1
     basis = np.stack([np.ones_like(u), u, u * u], axis=-1)[..., : degree + 1]  # (M, k, d)
     basis_here = np.stack([np.ones_like(u_here), u_here, u_here ** 2], axis=-1)[:, : degree + 1]
-    normal_matrix = np.einsum("mk,mki,mkj->mij", weight, basis, basis)
+    weighted_basis = basis * weight[..., None]
+    normal_matrix = weighted_basis.transpose(0, 2, 1) @ basis
     normal_matrix += np.eye(degree + 1) * 1e-12
     if degree == 2:  # no curvature from fewer than 5 points
         normal_matrix[:, 2, 2] += np.where(count >= 5, 0.0, 1e6)
     inverse = np.linalg.inv(normal_matrix)
-    coefficients = np.einsum("mij,mk,mkj,mk->mi", inverse, weight, basis, v)
-    fit = np.einsum("mki,mi->mk", basis, coefficients)
+    coefficients = (inverse @ (weighted_basis * v[..., None]).sum(axis=1)[..., None])[..., 0]
+    fit = (basis @ coefficients[..., None])[..., 0]
     scatter = ((v - fit) ** 2 * weight).sum(axis=1) / np.maximum(count - (degree + 1), 1)
     if config.smooth_map_surface:
         v_here = np.einsum("mi,mi->m", basis_here, coefficients)
         slope = coefficients[:, 1] + 2.0 * coefficients[:, 2] * u_here
         point = mean + u_here[:, None] * tangent + v_here[:, None] * normal
-        leverage = np.einsum("mi,mij,mkj,mk->mk", basis_here, inverse, basis, weight)
+        leverage = (weighted_basis @ (inverse @ basis_here[..., None]))[..., 0]
     else:  # the map point itself, with the PCA normal
         slope = np.zeros(len(map_points))
         point = map_points.copy()
@@ -520,7 +546,7 @@ def _fit_map_surface(tree: cKDTree, map_points: np.ndarray, config: Registration
     surface_normal /= np.linalg.norm(surface_normal, axis=1, keepdims=True)
     # variance of the slope at the map point from the neighbours' scatter about the fit
     slope_basis = np.stack([np.zeros_like(u_here), np.ones_like(u_here), 2.0 * u_here], axis=-1)[:, : degree + 1]
-    normal_variance = scatter * np.einsum("mi,mij,mj->m", slope_basis, inverse, slope_basis)
+    normal_variance = scatter * ((inverse @ slope_basis[..., None])[..., 0] * slope_basis).sum(axis=1)
     # a corner or a blob leaves more scatter about the fitted curve than the map's noise explains
     misfit2 = (config.max_surface_misfit_sigmas * config.map_surface_stddev) ** 2 + config.max_surface_misfit_m ** 2
     is_line &= scatter <= misfit2

@@ -110,6 +110,15 @@ def sample_map(world: World, spacing, jitter, rng) -> np.ndarray:
     return np.concatenate(points)
 
 
+def shifted_cells_map(world: World, spacing, stddev, cell, rng) -> np.ndarray:
+    """Exact samples, every cell x cell square of them shifted together by a random 2D vector
+    (how a grid map's quantization moves whole stretches of wall)."""
+    points = sample_map(world, spacing, 0.0, rng)
+    _, cell_index = np.unique(np.floor(points / cell).astype(int), axis=0, return_inverse=True)
+    shift = rng.normal(0.0, stddev, (cell_index.max() + 1, 2))
+    return points + shift[cell_index.ravel()]
+
+
 def clearance(world: World, point) -> float:
     """Distance from a point to the nearest surface (negative inside a pillar)."""
     distance = np.inf
@@ -227,6 +236,29 @@ def test_unbiased_and_consistent(room, kind):
     assert np.all(np.hypot(errors[:, 0], errors[:, 1]) < 0.02)
     assert 2.0 <= np.mean(nees) <= 4.5
     assert all(constrained)
+
+
+def test_map_error_shared_within_cells(room):
+    """A map whose error is shared by all samples in 0.2 m cells: with the matching correlation
+    length the covariance is consistent; treating the samples as independent is overconfident."""
+    rng = np.random.default_rng(12)
+    consistent = RegistrationConfig(map_resolution_m=0.02, map_surface_stddev_m=0.01, map_error_correlation_m=0.2)
+    naive = RegistrationConfig(map_resolution_m=0.02, map_surface_stddev_m=0.01)
+    nees = {"consistent": [], "naive": []}
+    for trial, truth in enumerate(free_poses(room, rng, 200)):
+        if trial % 4 == 0:
+            map_points = shifted_cells_map(room, 0.01, 0.01, 0.2, rng)
+            registrations = {"consistent": get_registration(consistent, map_points),
+                             "naive": get_registration(naive, map_points)}
+        points = scan_points(ray_cast(room, truth, rng))
+        guess = perturb(truth, rng, 0.05, np.deg2rad(2.0))
+        for name, registration in registrations.items():
+            result = registration.register(points, guess, uniform_cov(0.05, np.deg2rad(2.0)))
+            assert result.success, result.reason
+            error = pose_error(result.map_T_laser, truth)
+            nees[name].append(error @ np.linalg.solve(result.covariance, error))
+    assert 2.0 <= np.mean(nees["consistent"]) <= 4.5
+    assert np.mean(nees["naive"]) > 10.0
 
 
 @pytest.mark.parametrize("kind, leak", [("exact", 1e-9), ("grid-0.05", 1e-3)])
@@ -350,7 +382,7 @@ def test_same_input_same_result(room, room_registration):
 @pytest.mark.parametrize("overrides", [
     {"fine_voxel_size_m": -0.1}, {"fine_stage": "sometimes"}, {"min_inlier_share": 1.5},
     {"refine_max_iterations": 0}, {"refine_early_stride": 2.5}, {"smooth_map_surface": "yes"},
-    {"map_surface_stddev_m": -0.01}, {"range_noise_stddev_m": float("nan")},
+    {"map_surface_stddev_m": -0.01}, {"range_noise_stddev_m": float("nan")}, {"inlier_gate_m": "0.1"},
 ])
 def test_config_rejects_bad_values(overrides):
     with pytest.raises(ConfigError):

@@ -34,3 +34,12 @@ def test_start_pose_and_spawn_site(mybot):
     world = build_world(mybot, "default", start=np.array([1.0, -1.0, 0.5]))
     simulation = Simulation(world, mybot, np.random.default_rng(0))
     np.testing.assert_allclose(simulation.map_T_base(), [1.0, -1.0, 0.5], atol=1e-9)
+
+
+def test_wheel_data_links_point_at_the_shipped_folders():
+    import pathlib
+
+    package = pathlib.Path(resources.__file__).parent
+    for kind in ("models", "worlds", "maps", "experiments"):
+        link = package / "_data" / kind
+        assert link.resolve() == (package.parent / kind).resolve()
