@@ -91,6 +91,12 @@ def _build_parser() -> argparse.ArgumentParser:
     mapping.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.pgm/.yaml/.tum/.json")
     mapping.add_argument("--no-progress", action="store_true")
 
+    experiment = commands.add_parser("experiment", help="run a scenario (or all) and summarize it")
+    experiment.add_argument("name", nargs="?", default=None, help="scenario name, file, or 'all'")
+    experiment.add_argument("--list", action="store_true", help="list the scenarios")
+    experiment.add_argument("--out", default="out/experiments", help="output folder (default out/experiments)")
+    experiment.add_argument("--no-progress", action="store_true")
+
     bench = commands.add_parser("bench", help="measure speed ratios in one process")
     bench.add_argument("--json", default=None, help="also write the figures as JSON")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (for tests)")
@@ -197,6 +203,30 @@ def _cmd_map(args) -> int:
     return EXIT_INTERRUPTED if figures["interrupted"] else 0
 
 
+def _cmd_experiment(args) -> int:
+    from duckiesim.experiments import known_scenarios, load_scenario, run_scenario
+
+    known = known_scenarios()
+    if args.list:
+        for name in known:
+            print(f"{name:20s} {load_scenario(name).description}")
+        return 0
+    if args.name is None:
+        raise DuckiesimError(f"experiment: name a scenario or 'all' (known: {', '.join(known)})")
+    names = list(known) if args.name == "all" else [args.name]
+    scenarios = [load_scenario(name) for name in names]  # every file checked before any run
+    out = Path(args.out)
+    for scenario in scenarios:
+        summary, interrupted = run_scenario(scenario, out, progress=not args.no_progress)
+        print(f"{scenario.name}: {len(summary['runs'])} of {len(scenario.runs)} runs; summary in "
+              f"{out / scenario.name / 'summary.md'}", file=sys.stderr)
+        if interrupted:
+            print(f"duckiesim: interrupted; the finished runs' files are whole in {out / scenario.name}",
+                  file=sys.stderr)
+            return EXIT_INTERRUPTED
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from duckiesim.bench import run_bench
 
@@ -210,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
         args = _build_parser().parse_args(argv)
         if args.verbose:
             logging.getLogger("duckiesim").setLevel(logging.INFO)
-        handler = {"urdf": _cmd_urdf, "run": _cmd_run, "map": _cmd_map, "bench": _cmd_bench}[args.command]
+        handler = {"urdf": _cmd_urdf, "run": _cmd_run, "map": _cmd_map, "experiment": _cmd_experiment,
+                   "bench": _cmd_bench}[args.command]
         return handler(args)
     except DuckiesimError as error:
         print(f"duckiesim: error: {error}", file=sys.stderr)

@@ -31,6 +31,40 @@ class SimulationConfig:
     encoders: EncoderConfig = field(default_factory=EncoderConfig)
 
 
+@dataclass(frozen=True)
+class ExtraObstacle:
+    """An obstacle added to the world but not to its map (an unexpected object)."""
+
+    name: str
+    x: float
+    y: float
+    kind: str = "box"  # "box" | "cylinder"
+    size: tuple[float, float] = (0.2, 0.2)  # half extents (box) or (radius, radius)
+    yaw: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in ("box", "cylinder"):
+            raise ConfigError(f"obstacle '{self.name}': kind must be box or cylinder, not {self.kind!r}")
+        if min(self.size) <= 0:
+            raise ConfigError(f"obstacle '{self.name}': size must be positive")
+
+
+@dataclass(frozen=True)
+class WorldChanges:
+    """How the simulated world differs from the shipped one (its map stays as it was)."""
+
+    remove: tuple[str, ...] = ()
+    add: tuple[ExtraObstacle, ...] = ()
+
+
+@dataclass(frozen=True)
+class Kidnap:
+    """Move the robot at simulated time ``at`` to ``to`` without telling the localizer."""
+
+    at: float
+    to: tuple[float, float, float]
+
+
 from duckiesim.localizer_config import LocalizerConfig  # noqa: E402  (after the simulation config)
 
 
@@ -51,6 +85,8 @@ class RunConfig:
     save_scans: bool = False
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     localization: LocalizerConfig = field(default_factory=LocalizerConfig)
+    world_changes: WorldChanges = field(default_factory=WorldChanges)
+    kidnap: Kidnap | None = None
 
     def __post_init__(self):
         if self.duration <= 0:
@@ -78,6 +114,10 @@ def _convert(value, annotation, where: str):
         raise ConfigError(errors[0])
     if dataclasses.is_dataclass(annotation):
         return from_dict(annotation, value, where)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
     if origin is tuple:
         if not isinstance(value, (list, tuple)) or len(value) != len(args):
             raise ConfigError(f"{where}: expected {len(args)} values, got {value!r}")

@@ -14,6 +14,7 @@ accepted correction, and how many consecutive scans failed or were gated out.
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from dataclasses import dataclass
 
@@ -85,7 +86,7 @@ class EkfIcpLocalizer:
         jacobian = self._laser_jacobian(self.state)
         result = self.registration.register(points_laser, guess, jacobian @ self.cov @ jacobian.T)
         if not result.success:
-            self.skipped[result.reason.split(" (")[0]] += 1
+            self.skipped[re.sub(r"-?\d+(\.\d+)?", "N", result.reason.split(" (")[0])] += 1
             return False, result
         measured_map_T_base = se2.compose(result.map_T_laser, se2.inverse(self.base_T_laser))
         if self.method == "ekf-icp-seed":

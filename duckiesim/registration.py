@@ -224,7 +224,8 @@ class ScanToMapRegistration:
         self._coarse_map = _voxel_map(
             _voxel_down_sample(map_points, config.coarse_map_voxel_m), config.coarse_voxel_size_m, config
         )
-        self._fine_map = None if config.fine_stage == "never" else _voxel_map(map_points, config.fine_voxel_size_m, config)
+        self._fine_map = (None if config.fine_stage == "never"
+                          else _voxel_map(map_points, config.fine_voxel_size_m, config))
         self._kiss = Registration(
             max_num_iterations=config.kiss_max_iterations,
             convergence_criterion=config.kiss_convergence_criterion,
@@ -461,7 +462,8 @@ class ScanToMapRegistration:
         meat = np.zeros((3, 3))
         for part in parts:
             contribution = (part[:, None, :] * leverage[..., None]).reshape(-1, 3)
-            summed = np.stack([np.bincount(group, weights=contribution[:, k], minlength=size) for k in range(3)], axis=1)
+            summed = np.stack([np.bincount(group, weights=contribution[:, k], minlength=size)
+                               for k in range(3)], axis=1)
             meat += summed.T @ summed
         return meat
 

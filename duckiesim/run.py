@@ -60,10 +60,20 @@ class Setup:
     localizer: object | None
 
 
+def _extra_geom(extra) -> dict:
+    import mujoco
+
+    kind = mujoco.mjtGeom.mjGEOM_BOX if extra.kind == "box" else mujoco.mjtGeom.mjGEOM_CYLINDER
+    size = [extra.size[0], extra.size[1], 0.3] if extra.kind == "box" else [extra.size[0], 0.3, 0]
+    return dict(name=extra.name, type=kind, pos=[extra.x, extra.y, 0.3], size=size,
+                quat=[np.cos(extra.yaw / 2), 0, 0, np.sin(extra.yaw / 2)])
+
+
 def prepare(config: RunConfig, driver: Driver | None = None) -> Setup:
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()})
     start = None if config.start is None else np.array(config.start, dtype=float)
-    world = build_world(robot, config.world, start)
+    world = build_world(robot, config.world, start, config.world_changes.remove,
+                        tuple(_extra_geom(extra) for extra in config.world_changes.add))
     rng = np.random.default_rng(config.seed)
     encoders = config.simulation.encoders
     sim_config = SimConfig(config.simulation.wheel_acceleration,
@@ -97,7 +107,11 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
     try:
         frame = None
         map_T_base = simulation.map_T_base()
+        kidnap = config.kidnap
         for index in range(total_scans):
+            if kidnap is not None and simulation.time < kidnap.at <= simulation.time + period:
+                simulation.teleport(np.array(kidnap.to, dtype=float))
+                map_T_base = simulation.map_T_base()
             v, w = driver.command(simulation.time, map_T_base)
             simulation.set_cmd_vel(v, w)
             frame = simulation.advance_to_next_scan()
@@ -152,7 +166,29 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         metrics.update(trajectory_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
                                           np.array(log.covariances), np.array(log.corrected)))
         metrics.update(setup.localizer.counters())
+        if config.kidnap is not None:
+            metrics.update(kidnap_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
+                                          config.kidnap.at))
     return metrics
+
+
+RECOVERED_M = 0.05
+
+
+def kidnap_metrics(stamps, true, estimates, kidnap_at: float) -> dict:
+    """What happened around a kidnapping: the error before, its peak after, and when (if ever) it
+    came back under 5 cm for good."""
+    error = np.hypot(*(estimates[:, :2] - true[:, :2]).T)
+    before, after = stamps < kidnap_at, stamps >= kidnap_at
+    recovered = None
+    if after.any():
+        above = np.nonzero(after & (error >= RECOVERED_M))[0]
+        last_bad = above[-1] if len(above) else np.nonzero(after)[0][0] - 1
+        if last_bad + 1 < len(stamps):
+            recovered = float(stamps[last_bad + 1] - kidnap_at)
+    return {"kidnap_error_before_m": float(error[before].max()) if before.any() else None,
+            "kidnap_error_peak_m": float(error[after].max()) if after.any() else None,
+            "kidnap_recovered_after_s": recovered, "final_error_m": float(error[-1])}
 
 
 def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: bool = True) -> None:

@@ -98,6 +98,14 @@ class Simulation:
         world_T_base[:3, 3] = self.data.xpos[self._root_body]
         return world_T_base @ self.robot.base_T_laser_3d
 
+    def teleport(self, map_T_base: np.ndarray) -> None:
+        """Move the robot (at rest) to a pose; encoders and odometry are not told (kidnapping)."""
+        q = self._root_qpos
+        x, y, yaw = map_T_base
+        self.data.qpos[q:q + 7] = [x, y, self.data.qpos[q + 2], np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        self.data.qvel[self._root_dof:self._root_dof + 6] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
     def advance_to_next_scan(self) -> SensorFrame:
         """Step the physics one laser period and return the scan and odometry at its end."""
         ctrl = self.data.ctrl

@@ -54,7 +54,8 @@ def corridor_world() -> World:
 def arena_world(center) -> World:
     """A different world: a round arena of radius 2.5 m with two pillars, around `center`."""
     cx, cy = center
-    return World(NO_SEGMENTS, np.array([[cx + 0.3, cy - 0.2, 2.5], [cx + 1.2, cy + 0.5, 0.3], [cx - 1.0, cy + 0.8, 0.4]]))
+    pillars = [[cx + 0.3, cy - 0.2, 2.5], [cx + 1.2, cy + 0.5, 0.3], [cx - 1.0, cy + 0.8, 0.4]]
+    return World(NO_SEGMENTS, np.array(pillars))
 
 
 def ray_cast(world: World, map_T_laser, rng=None) -> np.ndarray:

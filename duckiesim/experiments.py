@@ -1,0 +1,167 @@
+"""Experiments: scenario files (YAML) that run a set of variants over seeds and summarize them.
+
+A scenario file has the keys ``description`` (one line), ``run`` (RunConfig keys shared by every
+run), ``seeds`` (list of ints) and ``variants`` (list of ``{name, run}``; the variant's ``run``
+keys override the shared ones). Every run's files go to ``OUT/<scenario>/<variant>/seed<N>/``;
+``OUT/<scenario>/summary.md`` and ``summary.json`` hold one row per run and one per variant.
+Unknown keys anywhere are errors naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from duckiesim import config as configuration
+from duckiesim import outputs, resources
+from duckiesim.config import RunConfig
+from duckiesim.errors import ConfigError
+
+SCENARIO_KEYS = {"description", "run", "seeds", "variants"}
+VARIANT_KEYS = {"name", "run"}
+SUMMARY_COLUMNS = ("ate_rmse_m", "ate_max_m", "yaw_rmse_deg", "nees_mean", "nees_frac_below_chi2_99",
+                   "corrections_applied", "corrections_rejected", "corrections_skipped", "realtime_factor")
+KIDNAP_COLUMNS = ("kidnap_error_before_m", "kidnap_error_peak_m", "kidnap_recovered_after_s", "final_error_m")
+
+
+@dataclass(frozen=True)
+class Run:
+    variant: str
+    seed: int
+    config: RunConfig
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    path: Path
+    description: str
+    runs: tuple[Run, ...]
+
+
+def _merge(base: dict, override: dict) -> dict:
+    merged = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def known_scenarios() -> dict[str, Path]:
+    return {path.stem: path for path in sorted(resources.experiments_dir().glob("*.yaml"))}
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    path = Path(name_or_path)
+    if not path.suffix:
+        known = known_scenarios()
+        if name_or_path not in known:
+            raise ConfigError(f"unknown scenario '{name_or_path}' (known: {', '.join(known)})")
+        path = known[name_or_path]
+    data = configuration.load_yaml(path)
+    for key in data:
+        if key not in SCENARIO_KEYS:
+            raise ConfigError(f"{path}: unknown key '{key}' (known: {', '.join(sorted(SCENARIO_KEYS))})")
+    base = data.get("run") or {}
+    if not isinstance(base, dict):
+        raise ConfigError(f"{path}: 'run' must be a mapping of run settings")
+    seeds = data.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
+                                                           for s in seeds):
+        raise ConfigError(f"{path}: 'seeds' must be a non-empty list of integers")
+    variants = data.get("variants") or [{"name": "default", "run": {}}]
+    if not isinstance(variants, list):
+        raise ConfigError(f"{path}: 'variants' must be a list")
+    runs = []
+    for index, variant in enumerate(variants):
+        where = f"{path}: variants[{index}]"
+        if not isinstance(variant, dict) or "name" not in variant:
+            raise ConfigError(f"{where}: a variant is a mapping with a 'name'")
+        for key in variant:
+            if key not in VARIANT_KEYS:
+                raise ConfigError(f"{where}: unknown key '{key}' (known: name, run)")
+        merged = _merge(base, variant.get("run") or {})
+        for seed in seeds:
+            config = configuration.from_dict(RunConfig, {**merged, "seed": seed}, f"{where} ({variant['name']})")
+            runs.append(Run(str(variant["name"]), seed, config))
+    names = [v["name"] for v in variants]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{path}: variant names must be unique")
+    return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs))
+
+
+def _format(value) -> str:
+    if value is None:
+        return "never"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def summarize(scenario: Scenario, rows: list[dict]) -> dict:
+    columns = [c for c in SUMMARY_COLUMNS + KIDNAP_COLUMNS if any(c in row for row in rows)]
+    per_variant = []
+    for variant in dict.fromkeys(row["variant"] for row in rows):
+        chosen = [row for row in rows if row["variant"] == variant]
+        entry = {"variant": variant, "runs": len(chosen)}
+        for column in columns:
+            values = [row.get(column) for row in chosen]
+            numbers = [v for v in values if isinstance(v, (int, float))]
+            entry[f"{column}_mean"] = float(np.mean(numbers)) if numbers else None
+            entry[f"{column}_max"] = float(np.max(numbers)) if numbers else None
+            if column == "kidnap_recovered_after_s":
+                entry["recovered_runs"] = len(numbers)
+        per_variant.append(entry)
+    return {"scenario": scenario.name, "description": scenario.description, "columns": columns,
+            "runs": rows, "variants": per_variant}
+
+
+def summary_markdown(summary: dict) -> str:
+    columns = summary["columns"]
+    lines = [f"# {summary['scenario']}", "", summary["description"], "",
+             "| variant | seed | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for row in summary["runs"]:
+        lines.append(f"| {row['variant']} | {row['seed']} | " + " | ".join(_format(row.get(c)) for c in columns) + " |")
+    lines += ["", "Per variant (mean / max over seeds):", "",
+              "| variant | runs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for entry in summary["variants"]:
+        cells = [f"{_format(entry[f'{c}_mean'])} / {_format(entry[f'{c}_max'])}" for c in columns]
+        if "recovered_runs" in entry:
+            cells[columns.index("kidnap_recovered_after_s")] += f" ({entry['recovered_runs']}/{entry['runs']} recovered)"
+        lines.append(f"| {entry['variant']} | {entry['runs']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_scenario(scenario: Scenario, out: Path, progress: bool = True) -> tuple[dict, bool]:
+    """Run every (variant, seed); returns (summary, interrupted). Finished runs are whole on disk."""
+    from tqdm import tqdm
+
+    from duckiesim.run import run
+
+    folder = out / scenario.name
+    rows, interrupted = [], False
+    with tqdm(total=len(scenario.runs), unit="run", disable=not progress, desc=scenario.name) as bar:
+        for item in scenario.runs:
+            run_folder = folder / item.variant / f"seed{item.seed}"
+            try:
+                result = run(item.config, run_folder, progress=False)
+            except KeyboardInterrupt:
+                interrupted = True
+                break
+            if result.interrupted:  # Ctrl-C inside the run: its partial files are whole too
+                interrupted = True
+                break
+            rows.append({"variant": item.variant, "seed": item.seed, "folder": str(run_folder),
+                         **{k: result.metrics.get(k) for k in SUMMARY_COLUMNS + KIDNAP_COLUMNS
+                            if k in result.metrics}})
+            bar.update()
+    summary = summarize(scenario, rows)
+    summary["interrupted"] = interrupted
+    outputs.write_json(folder / "summary.json", summary)
+    outputs.atomic_write_text(folder / "summary.md", summary_markdown(summary))
+    return summary, interrupted
