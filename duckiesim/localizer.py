@@ -171,17 +171,42 @@ def load_localization_map(map_path: str | None, world):
     shipped = resources.maps_dir() / f"{world.name}.yaml"
     if Path(world.source).resolve().parent == resources.worlds_dir().resolve() and shipped.is_file():
         return load_map(shipped, require_occupied=True), str(shipped)
-    return reference_grid(world), "rasterized from the world's geometry"
+    return reference_grid(world), REFERENCE_LABEL
+
+
+REFERENCE_LABEL = "rasterized from the world's geometry"
+
+
+def _map_surface_stddev(config, label: str, rasterized: bool) -> float | None:
+    """The map's surface error: as configured; else as ``duckiesim map`` measured it against the
+    world's true geometry (PREFIX.json beside the map); else resolution / sqrt(12)."""
+    import json
+    from pathlib import Path
+
+    if config.localization.map_surface_stddev_m is not None or rasterized:
+        return config.localization.map_surface_stddev_m
+    figures = Path(label).with_suffix(".json")
+    if figures.is_file():
+        try:
+            value = json.loads(figures.read_text()).get("surface_points_stddev_m")
+        except (OSError, ValueError):
+            value = None
+        if isinstance(value, (int, float)) and value > 0:
+            return float(value)
+    return None
 
 
 def make_localizer(config, robot, world) -> EkfIcpLocalizer:
     from duckiesim.maps import grid_to_points
 
     grid, label = load_localization_map(config.map, world)
+    rasterized = label == REFERENCE_LABEL
     # a grid built from laser scans has its surfaces about one range stddev toward free space
-    offset = robot.laser.noise_stddev if label != "rasterized from the world's geometry" else 0.0
+    offset = 0.0 if rasterized else robot.laser.noise_stddev
     registration = RegistrationConfig(range_noise_stddev_m=max(robot.laser.noise_stddev, 1e-4),
-                                      map_resolution_m=grid.resolution)
+                                      map_resolution_m=grid.resolution,
+                                      map_error_correlation_m=config.localization.map_error_correlation_m,
+                                      map_surface_stddev_m=_map_surface_stddev(config, label, rasterized))
     initial = world.spawn_map_T_base if config.initial_pose is None else np.array(config.initial_pose, dtype=float)
     return EkfIcpLocalizer(config.localizer, config.localization, robot,
                            grid_to_points(grid, surface_offset_m=offset), registration,

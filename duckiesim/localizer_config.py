@@ -25,3 +25,6 @@ class LocalizerConfig:
     uncertain_after_s: float = 0.5  # no accepted correction for this long: "uncertain"
     lost_after_s: float = 2.0  # ... for this long, or this many consecutive rejections: "lost"
     lost_after_rejections: int = 20
+    # The map's surface error is shared by the points of a stretch of wall (its sub-cell offset):
+    map_error_correlation_m: float = 1.0
+    map_surface_stddev_m: float | None = None  # None: resolution / sqrt(12)

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from duckiesim import outputs, se2, tum
 from duckiesim.config import RunConfig
-from duckiesim.maps import OccupancyGrid, save_map
+from duckiesim.maps import OccupancyGrid, grid_to_points, save_map, signed_distance
 from duckiesim.mapping import OccupancyMapper, map_quality
 from duckiesim.run import prepare
 from duckiesim.scan import scan_to_points
@@ -106,6 +106,11 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
     surface = sample_surface_points(polygons, circles, spacing=0.01)
     seen_distance, _ = cKDTree(np.vstack(hits)).query(surface, distance_upper_bound=SEEN_TOLERANCE_M)
     quality = map_quality(grid, surface, surface[np.isfinite(seen_distance)])
+    # How far the points a localizer matches against lie from the true surfaces: the localizer
+    # takes this as the map's surface error (see localizer.make_localizer).
+    matched = grid_to_points(grid, surface_offset_m=laser.noise_stddev)
+    offsets = signed_distance(matched, polygons, circles)
+    offsets = offsets[np.abs(offsets) < 5 * map_config.resolution]
     estimated, truth = np.array(estimated), np.array(truth)
     errors = np.hypot(*(estimated[:, :2] - truth[:, :2]).T)
     figures = {
@@ -113,6 +118,8 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
         "seed": run_config.seed, "trajectory": run_config.trajectory, "sim_seconds": float(stamps[-1]),
         "wall_seconds": wall, "scans_used": len(stamps),
         **quality,
+        "surface_points_bias_m": float(offsets.mean()),
+        "surface_points_stddev_m": float(offsets.std()),
         "front_end_end_drift_m": float(errors[-1]),
         "front_end_max_error_m": float(errors.max()),
         "front_end_end_yaw_drift_deg": float(np.degrees(abs(se2.wrap_angle(estimated[-1, 2] - truth[-1, 2])))),

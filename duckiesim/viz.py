@@ -68,9 +68,29 @@ class RerunViz:
         self._angles = None
         self._base_T_laser = None
         self._start = None
+        self._health = None
+
+    def _send_layout(self) -> None:
+        """Open on the map beside the plots, with no fiddling."""
+        import rerun.blueprint as rrb
+
+        self.stream.send_blueprint(rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="world", name="map (top view)"),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(origin="errors", name="errors"),
+                    rrb.TimeSeriesView(origin="consistency", name="NEES and its chi2 99% bound"),
+                    rrb.TimeSeriesView(origin="localizer", name="localizer"),
+                    rrb.TextLogView(origin="health", name="health"),
+                ),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=True,
+        ))
 
     def log_world(self, world, robot, localizer) -> None:
         rr, stream = self.rr, self.stream
+        self._send_layout()
         stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         strips = []
         for obstacle in world.obstacles:
@@ -133,6 +153,11 @@ class RerunViz:
             stream.log("localizer/corrected", rr.Scalars(float(estimate.corrected)))
             if estimate.inlier_share is not None:
                 stream.log("localizer/inlier_share", rr.Scalars(float(estimate.inlier_share)))
+            stream.log("localizer/tracking", rr.Scalars(float(estimate.health == "tracking")))
+            if estimate.health != self._health:
+                level = {"tracking": "INFO", "uncertain": "WARN", "lost": "ERROR"}.get(estimate.health, "INFO")
+                stream.log("health", rr.TextLog(f"{frame.stamp:.3f} s: {estimate.health}", level=level))
+                self._health = estimate.health
         map_T_laser = se2.compose(pose_for_scan, self._base_T_laser)
         valid = np.isfinite(frame.ranges)
         ranges = frame.ranges[valid].astype(float)
