@@ -101,9 +101,12 @@ class EkfIcpLocalizer:
         if not update.accepted:
             self.rejected += 1
             return False, result
-        self.state, self.cov = update.state, update.cov
         if self.method == "ekf-icp":
-            self.cov = _floor_covariance(self.cov, information)
+            state, cov = _no_news_where_unmeasured(self.state, self.cov, update.state,
+                                                   _floor_covariance(update.cov, information), information)
+        else:
+            state, cov = update.state, update.cov
+        self.state, self.cov = state, cov
         self.applied += 1
         return True, result
 
@@ -131,6 +134,30 @@ class EkfIcpLocalizer:
         return {"corrections_applied": self.applied, "corrections_rejected": self.rejected,
                 "corrections_skipped": int(sum(self.skipped.values())),
                 "corrections_skipped_by_reason": dict(sorted(self.skipped.items()))}
+
+
+def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, information):
+    """No update may move the estimate or shrink its variance along a direction the scan does
+    not measure.
+
+    The information is exactly zero along each scan's unmeasured direction (a corridor's axis),
+    but on a real grid that direction tilts a little from scan to scan with the map's noise, and
+    40 updates a second would add those slivers up into a confident, wrong position along the axis.
+    """
+    values, vectors = np.linalg.eigh(information)
+    unmeasured = vectors[:, values <= 1e-9 * max(values[-1], 1e-300)]
+    if unmeasured.shape[1] == 0:
+        return state, cov
+    change = state - prior_state
+    change[2] = se2.wrap_angle(change[2])
+    change = change - unmeasured @ (unmeasured.T @ change)
+    state = prior_state + change
+    state[2] = se2.wrap_angle(state[2])
+    for direction in unmeasured.T:
+        lost = direction @ prior_cov @ direction - direction @ cov @ direction
+        if lost > 0:
+            cov = cov + lost * np.outer(direction, direction)
+    return state, cov
 
 
 def _floor_covariance(cov: np.ndarray, information: np.ndarray) -> np.ndarray:
@@ -205,6 +232,7 @@ def make_localizer(config, robot, world) -> EkfIcpLocalizer:
     offset = 0.0 if rasterized else robot.laser.noise_stddev
     registration = RegistrationConfig(range_noise_stddev_m=max(robot.laser.noise_stddev, 1e-4),
                                       map_resolution_m=grid.resolution,
+                                      min_relative_information=config.localization.min_relative_information,
                                       map_error_correlation_m=config.localization.map_error_correlation_m,
                                       map_surface_stddev_m=_map_surface_stddev(config, label, rasterized))
     initial = world.spawn_map_T_base if config.initial_pose is None else np.array(config.initial_pose, dtype=float)

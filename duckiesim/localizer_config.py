@@ -28,3 +28,7 @@ class LocalizerConfig:
     # The map's surface error is shared by the points of a stretch of wall (its sub-cell offset):
     map_error_correlation_m: float = 1.0
     map_surface_stddev_m: float | None = None  # None: resolution / sqrt(12)
+    # A direction with less information than this share of the best one counts as unmeasured: on
+    # a real grid a corridor's walls look slightly tilted and leak ~4e-4 along the axis, which
+    # 40 updates a second would add up into false certainty.
+    min_relative_information: float = 3e-3

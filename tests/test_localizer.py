@@ -66,3 +66,15 @@ def test_seed_method_runs_beside_it():
     errors = trajectory_errors(np.array(log.map_T_base), np.array(log.estimates))
     assert errors.position_error_m.max() < 0.1  # trusts ICP (R << Q = I): close, not consistent
     assert setup.localizer.counters()["corrections_applied"] > 0
+
+
+def test_corridor_does_not_diverge_and_the_axis_variance_grows():
+    setup, log = _run(world="corridor", trajectory="explore", duration=30.0)
+    errors = trajectory_errors(np.array(log.map_T_base), np.array(log.estimates))
+    assert np.sqrt(np.mean(errors.position_error_m ** 2)) < 0.10
+    stamps, covariances = np.array(log.stamps), np.array(log.covariances)
+    axis_variance = covariances[:, 0, 0]  # the corridor runs along x; no end wall within 30 m
+    early, late = axis_variance[np.searchsorted(stamps, 2.0)], axis_variance[-1]
+    assert late > early  # grows with the driving instead of collapsing
+    assert np.all(np.diff(axis_variance) > -1e-12)
+    assert np.all(covariances[:, 1, 1] < 1e-3)  # across the corridor it stays well known
