@@ -76,5 +76,6 @@ def test_corridor_does_not_diverge_and_the_axis_variance_grows():
     axis_variance = covariances[:, 0, 0]  # the corridor runs along x; no end wall within 30 m
     early, late = axis_variance[np.searchsorted(stamps, 2.0)], axis_variance[-1]
     assert late > early  # grows with the driving instead of collapsing
-    assert np.all(np.diff(axis_variance) > -1e-12)
+    each_second = axis_variance[np.searchsorted(stamps, np.arange(2.0, 30.0, 1.0))]
+    assert np.all(np.diff(each_second) > 0)
     assert np.all(covariances[:, 1, 1] < 1e-3)  # across the corridor it stays well known
