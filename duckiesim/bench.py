@@ -95,10 +95,48 @@ def bench_run(quick: bool) -> dict:
             "run_none_realtime_factor": duration / wall}
 
 
+def bench_localizer(quick: bool) -> dict:
+    """Per-scan localization time (predict + register + update), and a whole run's realtime factor."""
+    from duckiesim.config import RunConfig
+    from duckiesim.run import execute, prepare
+
+    duration = 10.0 if quick else 60.0
+    setup = prepare(RunConfig(duration=duration, localizer="ekf-icp"))
+    localizer, step_seconds = setup.localizer, []
+    original = localizer.step
+
+    def timed_step(*args):
+        began = time.perf_counter()
+        estimate = original(*args)
+        step_seconds.append(time.perf_counter() - began)
+        return estimate
+
+    localizer.step = timed_step
+    _, _, wall = execute(setup, progress=False)
+    step_us = np.array(step_seconds) * 1e6
+    return {"localize_us_median": float(np.median(step_us)), "localize_us_p95": float(np.percentile(step_us, 95)),
+            "run_ekf_icp_realtime_factor": duration / wall}
+
+
+def bench_mapping(quick: bool) -> dict:
+    """Wall seconds to map the default world from a 120 s exploration, and the per-scan costs."""
+    from duckiesim.config import RunConfig
+    from duckiesim.mapmaker import MapConfig, build_map
+
+    duration = 30.0 if quick else 120.0
+    figures = build_map(RunConfig(world="default", trajectory="explore", duration=duration), MapConfig(), None,
+                        progress=False)
+    return {"map_default_sim_seconds": figures["sim_seconds"], "map_default_wall_seconds": figures["wall_seconds"],
+            "map_grid_update_us_per_scan": figures["grid_update_us_per_scan"],
+            "map_front_end_us_per_scan": figures["front_end_us_per_scan"]}
+
+
 def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures = {}
     figures.update(bench_laser(quick))
     figures.update(bench_run(quick))
+    figures.update(bench_localizer(quick))
+    figures.update(bench_mapping(quick))
     for name, value in figures.items():
         print(f"{name:32s} {value:12.3f}" if isinstance(value, float) else f"{name:32s} {value:>12}")
     if json_path is not None:

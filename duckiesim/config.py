@@ -81,7 +81,7 @@ class RunConfig:
     seed: int = 0
     start: tuple[float, float, float] | None = None
     initial_pose: tuple[float, float, float] | None = None
-    localizer: str = "none"
+    localizer: str = "ekf-icp"
     save_scans: bool = False
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     localization: LocalizerConfig = field(default_factory=LocalizerConfig)
