@@ -8,6 +8,7 @@ URDF geometry, the laser from a Gazebo ``<sensor type="ray">`` (or ``gpu_ray``/`
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import logging
 import re
@@ -256,6 +257,12 @@ def _footprint(urdf_model, root_link: str) -> np.ndarray | None:
     return best
 
 
+@functools.lru_cache(maxsize=None)
+def _warn_once(source: str, notice: str) -> None:
+    """Say a description's disagreement once per process, not once per run of an experiment."""
+    logger.warning("%s: %s", source, notice)
+
+
 def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
     """Read a URDF string into a RobotDescription, checking what duckiesim needs."""
     import yourdfpy
@@ -305,7 +312,7 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
                            f"URDF geometry gives {2 * radius:g} m; using the geometry")
 
     for notice in notices:
-        logger.warning("%s: %s", source, notice)
+        _warn_once(source, notice)
     laser = _laser_spec(root, source)
     if laser.link not in urdf_model.link_map:
         raise RobotDescriptionError(f"{source}: ray sensor references unknown link '{laser.link}'")
