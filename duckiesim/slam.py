@@ -23,11 +23,20 @@ class FrontEndConfig:
     max_iterations: int = 100
     convergence: float = 1e-5
     min_points: int = 30
+    scan_voxel_m: float = 0.02  # registration uses one point per voxel of this size (dense near)
     keyframe_distance_m: float = 0.1  # add a scan to the map after this much motion ...
     keyframe_angle_rad: float = 0.1  # ... or this much rotation
     min_relative_information: float = 0.05  # a direction with less (vs the best) keeps odometry
     normal_beams: int = 8  # normals from the returns this many beams either side (noise: 1 cm)
     normal_baseline_m: tuple[float, float] = (0.08, 0.5)  # ... if this far apart: one surface
+
+
+def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
+    """The first point of each voxel: near returns are dense, far ones keep their weight."""
+    if voxel <= 0 or len(points) == 0:
+        return points
+    _, first = np.unique(np.floor(points / voxel).astype(np.int64), axis=0, return_index=True)
+    return points[np.sort(first)]
 
 
 def _xyz(points_xy: np.ndarray) -> np.ndarray:
@@ -57,7 +66,8 @@ class ScanMatchingFrontEnd:
             return self.map_T_base.copy()
         guess = se2.compose(self.map_T_base, self.base_T_laser)
         if not self._map.empty():
-            aligned = self._registration.align_points_to_map(_xyz(points_laser), self._map, se2.to_matrix4(guess),
+            aligned = self._registration.align_points_to_map(_xyz(_voxel_thin(points_laser, config.scan_voxel_m)),
+                                                             self._map, se2.to_matrix4(guess),
                                                              config.max_correspondence_m, config.kernel_m2)
             map_T_laser = self._keep_odometry_where_unconstrained(guess, se2.from_matrix(np.asarray(aligned)),
                                                                    points_laser)

@@ -1,0 +1,419 @@
+"""Global localization from one laser scan and no prior: where in the map could this scan be?
+
+``GlobalSearch(grid, config)`` precomputes, once per map:
+- a signed distance field of the map's surfaces at the grid's resolution (the faces between
+  occupied and other cells are its zero level; negative inside occupied cells), used for the fine
+  refinement and the final score;
+- a coarse likelihood field, exp(-d^2 / 2 sigma^2) of that distance sampled on a coarser grid, and
+  a pyramid of max-pooled copies of it: level h holds, at each cell, the maximum over the
+  2^h x 2^h cells above and to the right of it (Cartographer's precomputation grids, after Olson's
+  multi-resolution correlative matching). A scan's mean over level h at the cells its points fall
+  in is an upper bound of its mean over level 0 at every position of that 2^h x 2^h block;
+- the candidate positions: free cells at least ``min_clearance_m`` from every occupied or unknown
+  cell.
+
+``search(points_laser)`` then
+1. subsamples the scan (``coarse_points`` points spread evenly along it, ranges up to
+   ``coarse_max_range_m``);
+2. runs a vectorized branch and bound over (yaw, x, y): every yaw on a ``yaw_step_deg`` circle, all
+   blocks of 2^levels cells at the top; a beam search gives a lower bound first, then every node
+   whose bound is within ``keep_margin`` of it is split, level by level, down to single coarse
+   cells (whose score is then the coarse likelihood score);
+3. suppresses non-maxima among the coarse leaves (``nms_distance_m`` / ``nms_yaw_deg``) and refines
+   the best ``refine_candidates`` with robust Gauss-Newton on the distance field (all candidates at
+   once), to about a centimetre;
+4. scores each refined pose on ``refine_points`` scan points (mean of exp(-d^2 / 2 score_sigma^2),
+   in [0, 1]), suppresses non-maxima again and returns the distinct hypotheses, best first.
+
+``ambiguous(hypotheses, margin)`` tells whether the best is not clearly better than the runner-up:
+in a symmetric room, or rooms that look alike, several hypotheses come back with nearly equal
+scores, and the caller should not trust the first one alone.
+
+All poses are ``map_T_laser``: the scan's points are in the laser frame. This is numerical core:
+numpy and scipy only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from duckiesim import se2
+from duckiesim.maps import OccupancyGrid
+
+
+@dataclass(frozen=True)
+class GlobalSearchConfig:
+    # coarse stage: branch and bound on a likelihood grid
+    coarse_resolution_m: float = 0.05  # cell of the coarse grid (positions and point lookups)
+    coarse_sigma_m: float = 0.08  # likelihood width there (covers the yaw and cell quantization)
+    yaw_step_deg: float = 1.5  # yaws searched: the full circle in this step
+    levels: int = 5  # pyramid levels above the coarse grid: top blocks are 2^levels cells wide
+    min_clearance_m: float = 0.2  # candidate laser positions: this far from occupied/unknown cells
+    coarse_points: int = 128  # scan points used by the coarse stage, spread along the scan
+    coarse_max_range_m: float = 12.0  # ... of at most this range
+    beam_width: int = 96  # beam search that gives the branch and bound its first lower bound
+    keep_margin: float = 0.2  # keep coarse leaves scoring within this of the best one
+    min_coarse_score: float = 0.1  # and never below this
+    max_frontier: int = 60_000  # at most this many nodes per level (best bounds first)
+    # fine stage: robust Gauss-Newton on the distance field, then the score
+    refine_candidates: int = 12  # distinct coarse leaves refined
+    refine_points: int = 360  # scan points used by the refinement and the score
+    refine_iterations: int = 12
+    refine_kernel_m: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)  # Cauchy scale, annealed
+    score_sigma_m: float = 0.05  # score = mean of exp(-d^2 / (2 sigma^2)) over the points
+    inlier_gate_m: float = 0.05  # inlier_share: points within this of a surface
+    # hypotheses
+    nms_distance_m: float = 0.5  # hypotheses closer than this ...
+    nms_yaw_deg: float = 15.0  # ... and this are one
+    max_hypotheses: int = 5
+    ambiguity_margin: float = 0.05  # ambiguous: runner-up score >= best - this
+
+    def __post_init__(self):
+        positive = ("coarse_resolution_m", "coarse_sigma_m", "yaw_step_deg", "coarse_max_range_m",
+                    "score_sigma_m", "inlier_gate_m", "nms_distance_m", "nms_yaw_deg")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"GlobalSearchConfig.{name} must be > 0, got {value}")
+        for name in ("levels", "coarse_points", "beam_width", "max_frontier", "refine_candidates",
+                     "refine_points", "max_hypotheses"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"GlobalSearchConfig.{name} must be >= 1")
+        if self.refine_iterations < 0 or self.min_clearance_m < 0 or self.keep_margin < 0:
+            raise ValueError("refine_iterations, min_clearance_m and keep_margin must be >= 0")
+        if not self.refine_kernel_m or min(self.refine_kernel_m) <= 0:
+            raise ValueError("refine_kernel_m must be a non-empty tuple of positive scales")
+
+
+@dataclass(frozen=True, eq=False)
+class Hypothesis:
+    """One place the scan fits: ``map_T_laser`` with its score in [0, 1]."""
+
+    map_T_laser: np.ndarray  # (3,)
+    score: float  # mean likelihood of the scan's points, exp(-d^2 / 2 score_sigma^2)
+    inlier_share: float  # share of the points within inlier_gate_m of a map surface
+    rms_inlier_m: float  # RMS distance to the surface of those inliers
+    coarse_score: float  # the branch and bound's score of the coarse cell it came from
+
+
+@dataclass(frozen=True, eq=False)
+class SearchResult:
+    hypotheses: list[Hypothesis]
+    ambiguous: bool
+    stats: dict = field(default_factory=dict)  # node counts per level, timings
+
+
+def ambiguous(hypotheses, margin: float = GlobalSearchConfig.ambiguity_margin) -> bool:
+    """True if the runner-up scores within ``margin`` of the best (best first, as search returns)."""
+    return len(hypotheses) >= 2 and hypotheses[1].score >= hypotheses[0].score - margin
+
+
+class GlobalSearch:
+    """Per-map precomputation (once) and the per-scan ``search``."""
+
+    def __init__(self, grid: OccupancyGrid, config: GlobalSearchConfig = GlobalSearchConfig()):
+        self.grid, self.config = grid, config
+        self._grid_T_map = se2.inverse(grid.origin)
+        res = grid.resolution
+        occupied = grid.occupied
+        if not occupied.any():
+            raise ValueError("global search needs a map with occupied cells")
+
+        # Signed distance to the surfaces (m): faces between occupied and other cells are at 0.
+        outside = ndimage.distance_transform_edt(~occupied)
+        inside = ndimage.distance_transform_edt(occupied)
+        sdf = np.where(occupied, -(inside - 0.5), outside - 0.5) * res
+        far = float(np.max(np.abs(sdf))) + 1.0  # beyond the grid: far from everything
+        self._sdf = np.pad(sdf, 1, constant_values=far).astype(np.float64)
+        self._far = far
+
+        # Candidate laser positions (fine cells), as in maps.free_spot: conservative clearance.
+        padded_free = np.pad(grid.free, 1, constant_values=False)
+        clearance = ndimage.distance_transform_edt(padded_free)[1:-1, 1:-1] * res
+        clearance = np.where(grid.free, clearance - res / math.sqrt(2.0), -np.inf)
+        fine_candidates = clearance >= config.min_clearance_m
+        self.num_candidate_cells = int(fine_candidates.sum())
+
+        # Coarse grid: cell (i, j) spans [j, j+1) x [i, i+1) * cres in the grid frame.
+        cres = config.coarse_resolution_m
+        self._cres = cres
+        hb = int(math.ceil(grid.height * res / cres))
+        wb = int(math.ceil(grid.width * res / cres))
+        centres_v = (np.arange(hb) + 0.5) * cres
+        centres_u = (np.arange(wb) + 0.5) * cres
+        fine_r = np.clip(np.floor(centres_v / res).astype(np.int64), 0, grid.height - 1)
+        fine_c = np.clip(np.floor(centres_u / res).astype(np.int64), 0, grid.width - 1)
+        coarse_d = np.abs(sdf[np.ix_(fine_r, fine_c)])
+        likelihood = np.exp(-0.5 * (coarse_d / config.coarse_sigma_m) ** 2)
+        coarse_candidates = np.zeros((hb, wb), dtype=bool)
+        rows, cols = np.nonzero(fine_candidates)
+        coarse_candidates[np.minimum((rows + 0.5) * res // cres, hb - 1).astype(np.int64),
+                          np.minimum((cols + 0.5) * res // cres, wb - 1).astype(np.int64)] = True
+
+        # Padding: a point up to coarse_max_range_m from any cell of the grid stays in the array.
+        diagonal = math.hypot(hb, wb) * cres
+        self._max_range = min(config.coarse_max_range_m, diagonal)
+        pad = int(math.ceil(self._max_range / cres)) + 2
+        block = 2 ** config.levels
+        hp, wp = hb + 2 * pad + block, wb + 2 * pad + block
+        self._pad, self._wp, self._hb, self._wb = pad, wp, hb, wb
+        level = np.zeros((hp, wp), dtype=np.float32)
+        level[pad:pad + hb, pad:pad + wb] = likelihood
+        mask = np.zeros((hp, wp), dtype=bool)
+        mask[pad:pad + hb, pad:pad + wb] = coarse_candidates
+        self._likelihood_levels, self._candidate_levels = [level.ravel()], [mask.ravel()]
+        for h in range(1, config.levels + 1):
+            step = 2 ** (h - 1)  # level h = max of level h-1 over a 2x2 block of step cells
+            level, mask = _max_pool(level, step), _max_pool(mask, step)
+            self._likelihood_levels.append(level.ravel())
+            self._candidate_levels.append(mask.ravel())
+
+        # Roots: top-level blocks that hold at least one candidate.
+        r0 = np.arange(0, hb, block)
+        c0 = np.arange(0, wb, block)
+        flat = ((r0[:, None] + pad) * wp + (c0[None, :] + pad)).ravel()
+        self._roots = flat[self._candidate_levels[-1][flat]].astype(np.int64)
+        n_yaw = int(round(360.0 / config.yaw_step_deg))
+        self._yaws = np.arange(n_yaw) * (2.0 * math.pi / n_yaw)
+
+    # --- the search ---------------------------------------------------------------------------
+
+    def search(self, points_laser, max_hypotheses: int | None = None) -> list[Hypothesis]:
+        """Distinct hypotheses of ``map_T_laser``, best first (empty if the scan has < 3 points)."""
+        return self.search_detailed(points_laser, max_hypotheses).hypotheses
+
+    def search_detailed(self, points_laser, max_hypotheses: int | None = None) -> SearchResult:
+        config = self.config
+        max_hypotheses = config.max_hypotheses if max_hypotheses is None else int(max_hypotheses)
+        start = time.perf_counter()
+        points = np.asarray(points_laser, dtype=float).reshape(-1, 2)
+        points = points[np.all(np.isfinite(points), axis=1)]
+        stats: dict = {"num_points": len(points)}
+        if len(points) < 3 or len(self._roots) == 0:
+            return SearchResult([], False, stats)
+        ranges = np.hypot(points[:, 0], points[:, 1])
+        near = points[ranges <= self._max_range]
+        coarse = _spread_along(near if len(near) >= 3 else points, config.coarse_points)
+        fine = _spread_along(points, config.refine_points)
+
+        leaves, leaf_scores = self._branch_and_bound(coarse, stats)
+        stats["t_coarse_s"] = time.perf_counter() - start
+        if len(leaves) == 0:
+            return SearchResult([], False, stats)
+        poses = self._leaf_poses(leaves)
+        keep = _non_maximum_suppression(poses, leaf_scores, config.nms_distance_m,
+                                        math.radians(config.nms_yaw_deg),
+                                        config.refine_candidates)
+        poses, coarse_scores = poses[keep], leaf_scores[keep]
+        refined = self._refine(poses, fine)
+        score, inlier_share, rms = self._score(refined, fine)
+        stats["t_refine_s"] = time.perf_counter() - start - stats["t_coarse_s"]
+        keep = _non_maximum_suppression(refined, score, config.nms_distance_m,
+                                        math.radians(config.nms_yaw_deg), max_hypotheses)
+        hypotheses = []
+        for k in keep:
+            map_T_laser = se2.compose(self.grid.origin, refined[k])
+            map_T_laser.flags.writeable = False
+            hypotheses.append(Hypothesis(map_T_laser, float(score[k]), float(inlier_share[k]),
+                                         float(rms[k]), float(coarse_scores[k])))
+        stats["t_total_s"] = time.perf_counter() - start
+        return SearchResult(hypotheses, ambiguous(hypotheses, config.ambiguity_margin), stats)
+
+    def score(self, points_laser, map_T_laser) -> float:
+        """The score ``search`` gives a pose (on the same kind of subsample), for comparisons."""
+        points = np.asarray(points_laser, dtype=float).reshape(-1, 2)
+        points = _spread_along(points[np.all(np.isfinite(points), axis=1)], self.config.refine_points)
+        pose = se2.compose(self._grid_T_map, np.asarray(map_T_laser, dtype=float))
+        return float(self._score(pose[None, :], points)[0][0])
+
+    # --- coarse: branch and bound -------------------------------------------------------------
+
+    def _offsets(self, points) -> np.ndarray:
+        """(n_yaw, M) flat index offsets of the points rotated by each yaw, in coarse cells."""
+        c, s = np.cos(self._yaws)[:, None], np.sin(self._yaws)[:, None]
+        x = c * points[None, :, 0] - s * points[None, :, 1]
+        y = s * points[None, :, 0] + c * points[None, :, 1]
+        dc = np.rint(x / self._cres).astype(np.int64)
+        dr = np.rint(y / self._cres).astype(np.int64)
+        return dr * self._wp + dc
+
+    def _bounds(self, level: int, yaw_index, flat, offsets) -> np.ndarray:
+        values = self._likelihood_levels[level]
+        out = np.empty(len(flat), dtype=np.float32)
+        chunk = 16384
+        for begin in range(0, len(flat), chunk):
+            end = begin + chunk
+            index = offsets[yaw_index[begin:end]]
+            index += flat[begin:end, None]
+            out[begin:end] = values[index].sum(axis=1)
+        return out / offsets.shape[1]
+
+    def _children(self, level: int, yaw_index, flat):
+        """Children (level - 1) of nodes, those with at least one candidate position."""
+        step = 2 ** (level - 1)
+        shifts = np.array([0, step, step * self._wp, step * self._wp + step])
+        child_flat = (flat[:, None] + shifts[None, :]).ravel()
+        child_yaw = np.repeat(yaw_index, 4)
+        valid = self._candidate_levels[level - 1][child_flat]
+        return child_yaw[valid], child_flat[valid]
+
+    def _branch_and_bound(self, points, stats):
+        config = self.config
+        offsets = self._offsets(points)
+        top = config.levels
+        n_yaw = len(self._yaws)
+        yaw_index = np.repeat(np.arange(n_yaw), len(self._roots))
+        flat = np.tile(self._roots, n_yaw)
+        bounds = self._bounds(top, yaw_index, flat, offsets)
+        evaluated = [len(flat)]
+
+        # A lower bound first: beam search, the best beam_width nodes of each level.
+        beam = np.argsort(bounds)[::-1][:config.beam_width]
+        beam_yaw, beam_flat = yaw_index[beam], flat[beam]
+        for level in range(top, 0, -1):
+            beam_yaw, beam_flat = self._children(level, beam_yaw, beam_flat)
+            beam_bounds = self._bounds(level - 1, beam_yaw, beam_flat, offsets)
+            order = np.argsort(beam_bounds)[::-1][:config.beam_width]
+            beam_yaw, beam_flat, beam_bounds = beam_yaw[order], beam_flat[order], beam_bounds[order]
+        lower = float(beam_bounds[0]) if len(beam_bounds) else 0.0
+        threshold = max(lower - config.keep_margin, config.min_coarse_score)
+        stats["beam_lower_bound"] = lower
+
+        # Then every node whose bound reaches the threshold, level by level.
+        keep = bounds >= threshold
+        yaw_index, flat, bounds = yaw_index[keep], flat[keep], bounds[keep]
+        for level in range(top, 0, -1):
+            if len(flat) > config.max_frontier:  # safety net: the best bounds first
+                order = np.argpartition(bounds, -config.max_frontier)[-config.max_frontier:]
+                yaw_index, flat = yaw_index[order], flat[order]
+            yaw_index, flat = self._children(level, yaw_index, flat)
+            bounds = self._bounds(level - 1, yaw_index, flat, offsets)
+            evaluated.append(len(flat))
+            best = float(bounds.max(initial=0.0))
+            threshold = max(threshold, best - config.keep_margin) if level == 1 else threshold
+            keep = bounds >= threshold
+            yaw_index, flat, bounds = yaw_index[keep], flat[keep], bounds[keep]
+        stats["nodes_evaluated"] = evaluated
+        stats["num_leaves"] = len(flat)
+        return np.column_stack([yaw_index, flat]), bounds.astype(np.float64)
+
+    def _leaf_poses(self, leaves) -> np.ndarray:
+        """Grid-frame poses of coarse leaves (yaw index, flat index): cell centres."""
+        rows, cols = np.divmod(leaves[:, 1], self._wp)
+        x = (cols - self._pad + 0.5) * self._cres
+        y = (rows - self._pad + 0.5) * self._cres
+        return np.column_stack([x, y, se2.wrap_angle(self._yaws[leaves[:, 0]])])
+
+    # --- fine: Gauss-Newton on the distance field ---------------------------------------------
+
+    def _distance(self, points_grid):
+        """Signed distance (m) and its gradient at (..., 2) grid-frame points (bilinear)."""
+        res = self.grid.resolution
+        u = points_grid[..., 0] / res + 0.5  # +1 for the padding, -0.5 to cell centres
+        v = points_grid[..., 1] / res + 0.5
+        h, w = self._sdf.shape
+        inside = (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1)
+        u = np.where(inside, u, 0.0)
+        v = np.where(inside, v, 0.0)
+        c0, r0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        fu, fv = u - c0, v - r0
+        flat = self._sdf.ravel()
+        i00 = r0 * w + c0
+        d00, d01 = flat[i00], flat[i00 + 1]
+        d10, d11 = flat[i00 + w], flat[i00 + w + 1]
+        d = (d00 * (1 - fu) + d01 * fu) * (1 - fv) + (d10 * (1 - fu) + d11 * fu) * fv
+        gu = ((d01 - d00) * (1 - fv) + (d11 - d10) * fv) / res
+        gv = ((d10 - d00) * (1 - fu) + (d11 - d01) * fu) / res
+        d = np.where(inside, d, self._far)
+        return d, np.where(inside, gu, 0.0), np.where(inside, gv, 0.0)
+
+    def _refine(self, poses, points) -> np.ndarray:
+        """Robust (Cauchy, annealed scale) Gauss-Newton of all poses at once."""
+        config = self.config
+        poses = poses.copy()
+        kernels = np.interp(np.arange(config.refine_iterations),
+                            np.linspace(0, max(config.refine_iterations - 1, 1),
+                                        len(config.refine_kernel_m)),
+                            config.refine_kernel_m)
+        for kernel in kernels:
+            c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+            rx = c * points[None, :, 0] - s * points[None, :, 1]
+            ry = s * points[None, :, 0] + c * points[None, :, 1]
+            world = np.stack([rx + poses[:, 0:1], ry + poses[:, 1:2]], axis=-1)
+            d, gx, gy = self._distance(world)
+            weight = 1.0 / (1.0 + (d / kernel) ** 2)
+            jacobian = np.stack([gx, gy, gy * rx - gx * ry], axis=-1)  # (K, M, 3)
+            wj = jacobian * weight[..., None]
+            hessian = np.einsum("kmi,kmj->kij", wj, jacobian)
+            gradient = np.einsum("kmi,km->ki", wj, d)
+            hessian += np.eye(3)[None] * (1e-6 + 1e-3 * np.trace(hessian, axis1=1, axis2=2)
+                                          [:, None, None] / 3.0)
+            step = -np.linalg.solve(hessian, gradient[..., None])[..., 0]
+            # a step never moves more than a few centimetres or a degree or so
+            scale = np.minimum(1.0, np.minimum(0.1 / (np.hypot(step[:, 0], step[:, 1]) + 1e-12),
+                                               0.05 / (np.abs(step[:, 2]) + 1e-12)))
+            poses += step * scale[:, None]
+        poses[:, 2] = se2.wrap_angle(poses[:, 2])
+        return poses
+
+    def _score(self, poses, points):
+        config = self.config
+        c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+        world = np.stack([c * points[None, :, 0] - s * points[None, :, 1] + poses[:, 0:1],
+                          s * points[None, :, 0] + c * points[None, :, 1] + poses[:, 1:2]], axis=-1)
+        d = np.abs(self._distance(world)[0])
+        score = np.exp(-0.5 * (d / config.score_sigma_m) ** 2).mean(axis=1)
+        inlier = d <= config.inlier_gate_m
+        share = inlier.mean(axis=1)
+        rms = np.sqrt(np.where(inlier, d ** 2, 0.0).sum(axis=1) / np.maximum(inlier.sum(axis=1), 1))
+        return score, share, rms
+
+
+# --- helpers ---------------------------------------------------------------------------------
+
+
+def _max_pool(array: np.ndarray, step: int) -> np.ndarray:
+    """out[r, c] = max of array at (r, c), (r + step, c), (r, c + step), (r + step, c + step)."""
+    out = array.copy()
+    np.maximum(out[:-step, :], array[step:, :], out=out[:-step, :])
+    rows = out.copy()
+    np.maximum(out[:, :-step], rows[:, step:], out=out[:, :-step])
+    return out
+
+
+def _spread_along(points: np.ndarray, count: int) -> np.ndarray:
+    """At most ``count`` of the (ordered) points, evenly spaced along the scan's outline.
+
+    Spacing is by arc length with jumps capped at 0.3 m, so dense near returns do not crowd out
+    far walls, and a gap between objects costs little.
+    """
+    if len(points) <= count:
+        return points
+    steps = np.minimum(np.linalg.norm(np.diff(points, axis=0), axis=1), 0.3)
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
+    targets = (np.arange(count) + 0.5) * (arc[-1] / count)
+    index = np.unique(np.clip(np.searchsorted(arc, targets), 0, len(points) - 1))
+    return points[index]
+
+
+def _non_maximum_suppression(poses, scores, distance_m, yaw_rad, limit) -> np.ndarray:
+    """Indices of the best poses, best first, none within distance_m and yaw_rad of a better one."""
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    poses = poses[order]
+    alive = np.ones(len(order), dtype=bool)
+    keep = []
+    for i in range(len(order)):
+        if not alive[i]:
+            continue
+        keep.append(order[i])
+        if len(keep) >= limit:
+            break
+        close = (np.hypot(poses[:, 0] - poses[i, 0], poses[:, 1] - poses[i, 1]) < distance_m) & (
+            np.abs(se2.wrap_angle(poses[:, 2] - poses[i, 2])) < yaw_rad)
+        alive &= ~close
+    return np.array(keep, dtype=np.int64)
