@@ -22,8 +22,11 @@
 3. suppresses non-maxima among the coarse leaves (``nms_distance_m`` / ``nms_yaw_deg``) and refines
    the best ``refine_candidates`` with robust Gauss-Newton on the distance field (all candidates at
    once), to about a centimetre;
-4. scores each refined pose on ``refine_points`` scan points (mean of exp(-d^2 / 2 score_sigma^2),
-   in [0, 1]), suppresses non-maxima again and returns the distinct hypotheses, best first.
+4. scores each refined pose on ``refine_points`` scan points: ``fit``, their mean likelihood
+   exp(-d^2 / 2 score_sigma^2), times 1 - ``through_share``, the share of ``through_beams`` beams
+   that pass through an occupied cell on their way (negative information: a scan from another
+   place fits walls here and there, but its beams cross walls); suppresses non-maxima again and
+   returns the distinct hypotheses, best first.
 
 ``ambiguous(hypotheses, margin)`` tells whether the best is not clearly better than the runner-up:
 in a symmetric room, or rooms that look alike, several hypotheses come back with nearly equal
@@ -56,7 +59,7 @@ class GlobalSearchConfig:
     min_clearance_m: float = 0.2  # candidate laser positions: this far from occupied/unknown cells
     coarse_points: int = 128  # scan points used by the coarse stage, spread along the scan
     coarse_max_range_m: float = 12.0  # ... of at most this range
-    beam_width: int = 96  # beam search that gives the branch and bound its first lower bound
+    beam_width: int = 64  # beam searches that give the branch and bound its lower bounds
     keep_margin: float = 0.2  # keep coarse leaves scoring within this of the best one
     min_coarse_score: float = 0.1  # and never below this
     max_frontier: int = 60_000  # at most this many nodes per level (best bounds first)
@@ -65,7 +68,9 @@ class GlobalSearchConfig:
     refine_points: int = 360  # scan points used by the refinement and the score
     refine_iterations: int = 12
     refine_kernel_m: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)  # Cauchy scale, annealed
-    score_sigma_m: float = 0.05  # score = mean of exp(-d^2 / (2 sigma^2)) over the points
+    score_sigma_m: float = 0.05  # fit = mean of exp(-d^2 / (2 sigma^2)) over the points
+    through_beams: int = 180  # beams checked for passing through occupied cells (0: no check)
+    through_margin_m: float = 0.1  # ... before their last this many metres
     inlier_gate_m: float = 0.05  # inlier_share: points within this of a surface
     # hypotheses
     nms_distance_m: float = 0.5  # hypotheses closer than this ...
@@ -95,7 +100,9 @@ class Hypothesis:
     """One place the scan fits: ``map_T_laser`` with its score in [0, 1]."""
 
     map_T_laser: np.ndarray  # (3,)
-    score: float  # mean likelihood of the scan's points, exp(-d^2 / 2 score_sigma^2)
+    score: float  # fit * (1 - through_share): what hypotheses are ranked by
+    fit: float  # mean likelihood of the scan's points, exp(-d^2 / 2 score_sigma^2)
+    through_share: float  # share of the checked beams that pass through an occupied cell
     inlier_share: float  # share of the points within inlier_gate_m of a map surface
     rms_inlier_m: float  # RMS distance to the surface of those inliers
     coarse_score: float  # the branch and bound's score of the coarse cell it came from
@@ -124,10 +131,12 @@ class GlobalSearch:
         if not occupied.any():
             raise ValueError("global search needs a map with occupied cells")
 
-        # Signed distance to the surfaces (m): faces between occupied and other cells are at 0.
-        outside = ndimage.distance_transform_edt(~occupied)
-        inside = ndimage.distance_transform_edt(occupied)
-        sdf = np.where(occupied, -(inside - 0.5), outside - 0.5) * res
+        # Signed distance to the surfaces (m): faces between free and other cells are at 0, and
+        # unknown cells count as inside (else the back face of a wall would attract points too).
+        free = grid.free
+        outside = ndimage.distance_transform_edt(free)
+        inside = ndimage.distance_transform_edt(~free)
+        sdf = np.where(free, outside - 0.5, -(inside - 0.5)) * res
         far = float(np.max(np.abs(sdf))) + 1.0  # beyond the grid: far from everything
         self._sdf = np.pad(sdf, 1, constant_values=far).astype(np.float64)
         self._far = far
@@ -162,8 +171,9 @@ class GlobalSearch:
         block = 2 ** config.levels
         hp, wp = hb + 2 * pad + block, wb + 2 * pad + block
         self._pad, self._wp, self._hb, self._wb = pad, wp, hb, wb
-        level = np.zeros((hp, wp), dtype=np.float32)
-        level[pad:pad + hb, pad:pad + wb] = likelihood
+        # Likelihood in 1/255 steps: uint8 lookups are cache friendly (sums of <= 257 fit uint16).
+        level = np.zeros((hp, wp), dtype=np.uint8)
+        level[pad:pad + hb, pad:pad + wb] = np.rint(likelihood * 255.0).astype(np.uint8)
         mask = np.zeros((hp, wp), dtype=bool)
         mask[pad:pad + hb, pad:pad + wb] = coarse_candidates
         self._likelihood_levels, self._candidate_levels = [level.ravel()], [mask.ravel()]
@@ -184,7 +194,12 @@ class GlobalSearch:
     # --- the search ---------------------------------------------------------------------------
 
     def search(self, points_laser, max_hypotheses: int | None = None) -> list[Hypothesis]:
-        """Distinct hypotheses of ``map_T_laser``, best first (empty if the scan has < 3 points)."""
+        """Distinct hypotheses of ``map_T_laser``, best first.
+
+        ``points_laser``: (N, 2) scan points in the laser frame, in beam order (the subsamples are
+        spread along the scan by arc length). Empty if fewer than 3 points lie within
+        ``coarse_max_range_m``, or nothing scores ``min_coarse_score``.
+        """
         return self.search_detailed(points_laser, max_hypotheses).hypotheses
 
     def search_detailed(self, points_laser, max_hypotheses: int | None = None) -> SearchResult:
@@ -197,8 +212,10 @@ class GlobalSearch:
         if len(points) < 3 or len(self._roots) == 0:
             return SearchResult([], False, stats)
         ranges = np.hypot(points[:, 0], points[:, 1])
-        near = points[ranges <= self._max_range]
-        coarse = _spread_along(near if len(near) >= 3 else points, config.coarse_points)
+        near = points[ranges <= self._max_range]  # farther points would leave the padding
+        if len(near) < 3:
+            return SearchResult([], False, stats)
+        coarse = _spread_along(near, config.coarse_points)
         fine = _spread_along(points, config.refine_points)
 
         leaves, leaf_scores = self._branch_and_bound(coarse, stats)
@@ -211,7 +228,9 @@ class GlobalSearch:
                                         config.refine_candidates)
         poses, coarse_scores = poses[keep], leaf_scores[keep]
         refined = self._refine(poses, fine)
-        score, inlier_share, rms = self._score(refined, fine)
+        fit, inlier_share, rms = self._fit(refined, fine)
+        through = self._through_share(refined, fine)
+        score = fit * (1.0 - through)
         stats["t_refine_s"] = time.perf_counter() - start - stats["t_coarse_s"]
         keep = _non_maximum_suppression(refined, score, config.nms_distance_m,
                                         math.radians(config.nms_yaw_deg), max_hypotheses)
@@ -219,8 +238,9 @@ class GlobalSearch:
         for k in keep:
             map_T_laser = se2.compose(self.grid.origin, refined[k])
             map_T_laser.flags.writeable = False
-            hypotheses.append(Hypothesis(map_T_laser, float(score[k]), float(inlier_share[k]),
-                                         float(rms[k]), float(coarse_scores[k])))
+            hypotheses.append(Hypothesis(map_T_laser, float(score[k]), float(fit[k]),
+                                         float(through[k]), float(inlier_share[k]), float(rms[k]),
+                                         float(coarse_scores[k])))
         stats["t_total_s"] = time.perf_counter() - start
         return SearchResult(hypotheses, ambiguous(hypotheses, config.ambiguity_margin), stats)
 
@@ -229,7 +249,8 @@ class GlobalSearch:
         points = np.asarray(points_laser, dtype=float).reshape(-1, 2)
         points = _spread_along(points[np.all(np.isfinite(points), axis=1)], self.config.refine_points)
         pose = se2.compose(self._grid_T_map, np.asarray(map_T_laser, dtype=float))
-        return float(self._score(pose[None, :], points)[0][0])
+        fit = self._fit(pose[None, :], points)[0][0]
+        return float(fit * (1.0 - self._through_share(pose[None, :], points)[0]))
 
     # --- coarse: branch and bound -------------------------------------------------------------
 
@@ -243,15 +264,18 @@ class GlobalSearch:
         return dr * self._wp + dc
 
     def _bounds(self, level: int, yaw_index, flat, offsets) -> np.ndarray:
+        """Mean coarse likelihood of the points at the nodes' corner cells, from pyramid ``level``."""
         values = self._likelihood_levels[level]
-        out = np.empty(len(flat), dtype=np.float32)
+        count = offsets.shape[1]
+        total = np.uint16 if count <= 257 else np.uint32
+        out = np.empty(len(flat), dtype=total)
         chunk = 16384
         for begin in range(0, len(flat), chunk):
             end = begin + chunk
             index = offsets[yaw_index[begin:end]]
             index += flat[begin:end, None]
-            out[begin:end] = values[index].sum(axis=1)
-        return out / offsets.shape[1]
+            out[begin:end] = values[index].sum(axis=1, dtype=total)
+        return out * np.float32(1.0 / (255.0 * count))
 
     def _children(self, level: int, yaw_index, flat):
         """Children (level - 1) of nodes, those with at least one candidate position."""
@@ -272,35 +296,42 @@ class GlobalSearch:
         bounds = self._bounds(top, yaw_index, flat, offsets)
         evaluated = [len(flat)]
 
-        # A lower bound first: beam search, the best beam_width nodes of each level.
-        beam = np.argsort(bounds)[::-1][:config.beam_width]
-        beam_yaw, beam_flat = yaw_index[beam], flat[beam]
+        # Then every node whose bound reaches the threshold, level by level. The threshold is the
+        # best leaf found so far less keep_margin; a beam search from the best nodes of each level
+        # finds good leaves early (the deeper the level, the better its best nodes).
+        lower = 0.0
         for level in range(top, 0, -1):
-            beam_yaw, beam_flat = self._children(level, beam_yaw, beam_flat)
-            beam_bounds = self._bounds(level - 1, beam_yaw, beam_flat, offsets)
-            order = np.argsort(beam_bounds)[::-1][:config.beam_width]
-            beam_yaw, beam_flat, beam_bounds = beam_yaw[order], beam_flat[order], beam_bounds[order]
-        lower = float(beam_bounds[0]) if len(beam_bounds) else 0.0
-        threshold = max(lower - config.keep_margin, config.min_coarse_score)
-        stats["beam_lower_bound"] = lower
-
-        # Then every node whose bound reaches the threshold, level by level.
-        keep = bounds >= threshold
-        yaw_index, flat, bounds = yaw_index[keep], flat[keep], bounds[keep]
-        for level in range(top, 0, -1):
+            lower = max(lower, self._beam_descent(level, yaw_index, flat, bounds, offsets))
+            threshold = max(lower - config.keep_margin, config.min_coarse_score)
+            keep = bounds >= threshold
+            yaw_index, flat, bounds = yaw_index[keep], flat[keep], bounds[keep]
             if len(flat) > config.max_frontier:  # safety net: the best bounds first
                 order = np.argpartition(bounds, -config.max_frontier)[-config.max_frontier:]
                 yaw_index, flat = yaw_index[order], flat[order]
             yaw_index, flat = self._children(level, yaw_index, flat)
             bounds = self._bounds(level - 1, yaw_index, flat, offsets)
             evaluated.append(len(flat))
-            best = float(bounds.max(initial=0.0))
-            threshold = max(threshold, best - config.keep_margin) if level == 1 else threshold
-            keep = bounds >= threshold
-            yaw_index, flat, bounds = yaw_index[keep], flat[keep], bounds[keep]
+        lower = max(lower, float(bounds.max(initial=0.0)))
+        keep = bounds >= max(lower - config.keep_margin, config.min_coarse_score)
+        yaw_index, flat, bounds = yaw_index[keep], flat[keep], bounds[keep]
+        stats["best_coarse_score"] = lower
         stats["nodes_evaluated"] = evaluated
         stats["num_leaves"] = len(flat)
         return np.column_stack([yaw_index, flat]), bounds.astype(np.float64)
+
+    def _beam_descent(self, level, yaw_index, flat, bounds, offsets) -> float:
+        """Best leaf score reached by keeping the beam_width best nodes of each level below."""
+        width = self.config.beam_width
+        if len(bounds) > width:
+            order = np.argpartition(bounds, -width)[-width:]
+            yaw_index, flat = yaw_index[order], flat[order]
+        for h in range(level, 0, -1):
+            yaw_index, flat = self._children(h, yaw_index, flat)
+            bounds = self._bounds(h - 1, yaw_index, flat, offsets)
+            if len(bounds) > width:
+                order = np.argpartition(bounds, -width)[-width:]
+                yaw_index, flat, bounds = yaw_index[order], flat[order], bounds[order]
+        return float(bounds.max(initial=0.0))
 
     def _leaf_poses(self, leaves) -> np.ndarray:
         """Grid-frame poses of coarse leaves (yaw index, flat index): cell centres."""
@@ -361,7 +392,7 @@ class GlobalSearch:
         poses[:, 2] = se2.wrap_angle(poses[:, 2])
         return poses
 
-    def _score(self, poses, points):
+    def _fit(self, poses, points):
         config = self.config
         c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
         world = np.stack([c * points[None, :, 0] - s * points[None, :, 1] + poses[:, 0:1],
@@ -372,6 +403,40 @@ class GlobalSearch:
         share = inlier.mean(axis=1)
         rms = np.sqrt(np.where(inlier, d ** 2, 0.0).sum(axis=1) / np.maximum(inlier.sum(axis=1), 1))
         return score, share, rms
+
+    def _through_share(self, poses, points) -> np.ndarray:
+        """Share of (up to through_beams of) the beams that cross an occupied cell before the end.
+
+        Samples every grid cell's length along each beam, from the laser to through_margin_m
+        short of its end; a cell is crossed if a sample falls in it (thin walls crossed at a
+        corner can slip between samples: this undercounts, never overcounts).
+        """
+        config = self.config
+        if config.through_beams <= 0 or len(points) == 0:
+            return np.zeros(len(poses))
+        beams = points[np.linspace(0, len(points) - 1, min(config.through_beams, len(points)))
+                       .round().astype(np.int64)]
+        ranges = np.hypot(beams[:, 0], beams[:, 1])
+        step = self.grid.resolution
+        counts = np.maximum(np.floor((ranges - config.through_margin_m) / step), 0).astype(np.int64)
+        if counts.sum() == 0:
+            return np.zeros(len(poses))
+        beam = np.repeat(np.arange(len(beams)), counts)
+        first = np.cumsum(counts) - counts
+        along = (np.arange(counts.sum()) - first[beam] + 1) * step
+        samples = beams[beam] * (along / ranges[beam])[:, None]  # (S, 2) in the laser frame
+        occupied = self.grid.occupied
+        h, w = occupied.shape
+        share = np.empty(len(poses))
+        for k, pose in enumerate(poses):
+            grid_points = se2.transform_points(pose, samples) / step
+            cols = np.floor(grid_points[:, 0]).astype(np.int64)
+            rows = np.floor(grid_points[:, 1]).astype(np.int64)
+            inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+            hit = np.zeros(len(samples), dtype=bool)
+            hit[inside] = occupied[rows[inside], cols[inside]]
+            share[k] = np.count_nonzero(np.bincount(beam[hit], minlength=len(beams))) / len(beams)
+        return share
 
 
 # --- helpers ---------------------------------------------------------------------------------
@@ -407,13 +472,11 @@ def _non_maximum_suppression(poses, scores, distance_m, yaw_rad, limit) -> np.nd
     poses = poses[order]
     alive = np.ones(len(order), dtype=bool)
     keep = []
-    for i in range(len(order)):
-        if not alive[i]:
-            continue
+    while len(keep) < limit and alive.any():
+        i = int(np.argmax(alive))  # the best pose not yet suppressed
         keep.append(order[i])
-        if len(keep) >= limit:
-            break
         close = (np.hypot(poses[:, 0] - poses[i, 0], poses[:, 1] - poses[i, 1]) < distance_m) & (
             np.abs(se2.wrap_angle(poses[:, 2] - poses[i, 2])) < yaw_rad)
         alive &= ~close
+        alive[i] = False
     return np.array(keep, dtype=np.int64)

@@ -20,12 +20,13 @@ from duckiesim.config import RunConfig
 from duckiesim.maps import OccupancyGrid, grid_to_points, save_map, signed_distance
 from duckiesim.mapping import OccupancyMapper, map_quality
 from duckiesim.run import prepare
-from duckiesim.scan import scan_to_points
+from duckiesim.scan import scan_to_points, shadow_filter
 from duckiesim.slam import ScanMatchingFrontEnd
 from duckiesim.world import obstacle_shapes
 
-# A true surface point counts as seen if a return within the mapping range, placed with the true
-# pose, lands this close to it.
+# A true surface point counts as seen if a return that the grid takes (within the mapping range,
+# not grazing), placed with the true pose, lands this close to it. The figure with grazing returns
+# counted as seen too is reported beside it.
 SEEN_TOLERANCE_M = 0.03
 
 
@@ -35,6 +36,7 @@ class MapConfig:
     poses: str = "slam"  # "slam" | "truth"
     scan_stride: int = 4  # use every this many scans (10 Hz at the default 40 Hz laser)
     max_mapping_range: float = 12.0  # like gmapping's maxUrange: farther returns only clear
+    shadow_min_angle_deg: float = 10.0  # grazing returns are left out of the grid
     beam_stride: int = 1  # the front end registers every this many beams (halving lost 0.5 deg of yaw)
 
 
@@ -62,7 +64,7 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
                              clearing_range=map_config.max_mapping_range)
     front_end = ScanMatchingFrontEnd(robot.base_T_laser, start)
     beams = slice(None, None, map_config.beam_stride)
-    stamps, estimated, truth, hits = [], [], [], []
+    stamps, estimated, truth, hits, grazing_hits = [], [], [], [], []
     grid_seconds = front_end_seconds = 0.0
     wall_start = time.perf_counter()
     total = int(round(run_config.duration / laser.period))
@@ -86,6 +88,7 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
                     middle = time.perf_counter()
                     # Grazing returns from far away smear walls: beyond the mapping range, clear only.
                     mapped = np.where(frame.ranges > map_config.max_mapping_range, np.inf, frame.ranges)
+                    mapped = shadow_filter(mapped, laser.angles, map_config.shadow_min_angle_deg)
                     mapper.integrate(se2.compose(map_T_base, robot.base_T_laser), mapped, laser.angles,
                                      laser.range_max, laser.range_min)
                     grid_seconds += time.perf_counter() - middle
@@ -94,6 +97,8 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
                     estimated.append(map_T_base)
                     truth.append(frame.map_T_base)
                     hits.append(se2.transform_points(frame.map_T_laser, scan_to_points(mapped, laser.angles)))
+                    within = np.where(frame.ranges > map_config.max_mapping_range, np.inf, frame.ranges)
+                    grazing_hits.append(se2.transform_points(frame.map_T_laser, scan_to_points(within, laser.angles)))
                 if driver.finished and not getattr(driver, "keep_running", False):
                     break
         except KeyboardInterrupt:
@@ -106,6 +111,9 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
     surface = sample_surface_points(polygons, circles, spacing=0.01)
     seen_distance, _ = cKDTree(np.vstack(hits)).query(surface, distance_upper_bound=SEEN_TOLERANCE_M)
     quality = map_quality(grid, surface, surface[np.isfinite(seen_distance)])
+    grazing_distance, _ = cKDTree(np.vstack(grazing_hits)).query(surface, distance_upper_bound=SEEN_TOLERANCE_M)
+    quality["surface_covered_incl_grazing"] = map_quality(grid, surface, surface[np.isfinite(grazing_distance)])[
+        "surface_covered"]
     # How far the points a localizer matches against lie from the true surfaces: the localizer
     # takes this as the map's surface error (see localizer.make_localizer).
     matched = grid_to_points(grid, surface_offset_m=laser.noise_stddev)

@@ -47,3 +47,37 @@ def scan_to_points(ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
     valid = np.isfinite(ranges)
     r, a = ranges[valid], np.asarray(angles)[valid]
     return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+
+def shadow_filter(ranges: np.ndarray, angles: np.ndarray, min_angle_deg: float = 10.0,
+                  neighbors: int = 2) -> np.ndarray:
+    """Ranges with grazing and veiling returns set to NaN, like ROS laser_filters' ScanShadowsFilter.
+
+    A return is dropped when the line to one of its ``neighbors`` beams on either side makes an
+    angle under ``min_angle_deg`` (or over 180 - that) with the beam itself: the beam grazes a
+    surface, or straddles an edge. Such returns put walls where there are none and, cleared
+    along their length, wear walls away.
+    """
+    ranges = np.asarray(ranges, dtype=float)
+    result = ranges.copy()
+    valid = np.isfinite(ranges)
+    points = np.column_stack([np.where(valid, ranges, 0.0) * np.cos(angles),
+                              np.where(valid, ranges, 0.0) * np.sin(angles)])
+    limit = np.cos(np.radians(min_angle_deg))
+    drop = np.zeros(len(ranges), dtype=bool)
+    for offset in range(1, neighbors + 1):
+        for shift in (offset, -offset):
+            other = np.roll(points, shift, axis=0)
+            other_valid = np.roll(valid, shift)
+            if shift > 0:
+                other_valid[:shift] = False
+            else:
+                other_valid[shift:] = False
+            to_other = other - points
+            length = np.hypot(to_other[:, 0], to_other[:, 1])
+            # angle between the beam (from the point back to the sensor) and the line to the neighbour
+            reach = np.where(valid, ranges, 1.0)
+            cosine = np.abs((-points * to_other).sum(axis=1)) / np.maximum(length * reach, 1e-12)
+            drop |= valid & other_valid & (length > 0) & (cosine > limit)
+    result[drop] = np.nan
+    return result
