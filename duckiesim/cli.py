@@ -31,6 +31,10 @@ def _pose(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"expected X,Y,YAW (three numbers), got {text!r}") from None
 
 
+def _pose_or_unknown(text: str):
+    return "unknown" if text == "unknown" else _pose(text)
+
+
 def _name_value(text: str) -> tuple[str, str]:
     if "=" not in text or not text.split("=", 1)[0]:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
@@ -67,8 +71,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=None, help="seed of the run's one random generator")
     run.add_argument("--start", type=_pose, default=None, metavar="X,Y,YAW", help="true start pose")
     run.add_argument("--localizer", default=None, choices=("none", "ekf-icp", "ekf-icp-seed"))
-    run.add_argument("--initial-pose", type=_pose, default=None, metavar="X,Y,YAW",
-                     help="start pose told to the localizer (default: the true start)")
+    run.add_argument("--initial-pose", type=_pose_or_unknown, default=None, metavar="X,Y,YAW|unknown",
+                     help="start pose told to the localizer (default: the true start; unknown: no prior)")
     run.add_argument("--save-scans", action="store_const", const=True, default=None, help="write scans.npz")
     run.add_argument("--out", default=None, help="folder for the result files")
     views = run.add_mutually_exclusive_group()

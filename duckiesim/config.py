@@ -62,7 +62,7 @@ class Kidnap:
     """Move the robot at simulated time ``at`` to ``to`` without telling the localizer."""
 
     at: float
-    to: tuple[float, float, float]
+    to: tuple[float, float, float] | None = None  # None: a random point of the path, 2 m away or more
 
 
 from duckiesim.localizer_config import LocalizerConfig  # noqa: E402  (after the simulation config)
@@ -80,7 +80,8 @@ class RunConfig:
     duration: float = 60.0
     seed: int = 0
     start: tuple[float, float, float] | None = None
-    initial_pose: tuple[float, float, float] | None = None
+    random_start: bool = False  # start at a random point of the route (map-frame routes only)
+    initial_pose: tuple[float, float, float] | str | None = None  # "unknown": no prior at all
     localizer: str = "ekf-icp"
     save_scans: bool = False
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
@@ -93,6 +94,10 @@ class RunConfig:
             raise ConfigError(f"duration must be positive, not {self.duration:g}")
         if self.localizer not in LOCALIZERS:
             raise ConfigError(f"localizer must be one of {', '.join(LOCALIZERS)}, not {self.localizer!r}")
+        if isinstance(self.initial_pose, str) and self.initial_pose != "unknown":
+            raise ConfigError(f"initial_pose must be X,Y,YAW or 'unknown', not {self.initial_pose!r}")
+        if self.random_start and self.start is not None:
+            raise ConfigError("give either start or random_start, not both")
         if self.simulation.wheel_acceleration <= 0:
             raise ConfigError("simulation.wheel_acceleration must be positive")
         if self.simulation.encoders.noise_stddev_per_rad < 0:

@@ -20,11 +20,14 @@ from duckiesim import outputs, resources
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError
 
-SCENARIO_KEYS = {"description", "run", "seeds", "variants"}
+SCENARIO_KEYS = {"description", "run", "seeds", "variants", "columns"}
 VARIANT_KEYS = {"name", "run"}
 SUMMARY_COLUMNS = ("ate_rmse_m", "ate_max_m", "yaw_rmse_deg", "nees_mean", "nees_frac_below_chi2_99",
                    "corrections_applied", "corrections_rejected", "corrections_skipped", "realtime_factor")
-KIDNAP_COLUMNS = ("kidnap_error_before_m", "kidnap_error_peak_m", "kidnap_recovered_after_s", "final_error_m")
+KIDNAP_COLUMNS = ("kidnap_error_before_m", "kidnap_error_peak_m", "kidnap_noticed_after_s",
+                  "kidnap_recovered_after_s", "final_error_m", "localized_after_s", "tracking_while_wrong_max_s",
+                  "relocalizations")
+NEVER_COLUMNS = ("kidnap_noticed_after_s", "kidnap_recovered_after_s", "localized_after_s")
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,7 @@ class Scenario:
     path: Path
     description: str
     runs: tuple[Run, ...]
+    columns: tuple[str, ...] = SUMMARY_COLUMNS
 
 
 def _merge(base: dict, override: dict) -> dict:
@@ -89,10 +93,14 @@ def load_scenario(name_or_path: str) -> Scenario:
         for seed in seeds:
             config = configuration.from_dict(RunConfig, {**merged, "seed": seed}, f"{where} ({variant['name']})")
             runs.append(Run(str(variant["name"]), seed, config))
+    columns = data.get("columns", list(SUMMARY_COLUMNS))
+    known_columns = SUMMARY_COLUMNS + KIDNAP_COLUMNS
+    if not isinstance(columns, list) or any(c not in known_columns for c in columns):
+        raise ConfigError(f"{path}: 'columns' must be a list of: {', '.join(known_columns)}")
     names = [v["name"] for v in variants]
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: variant names must be unique")
-    return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs))
+    return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs), tuple(columns))
 
 
 def _format(value) -> str:
@@ -104,7 +112,7 @@ def _format(value) -> str:
 
 
 def summarize(scenario: Scenario, rows: list[dict]) -> dict:
-    columns = [c for c in SUMMARY_COLUMNS + KIDNAP_COLUMNS if any(c in row for row in rows)]
+    columns = [c for c in scenario.columns if any(c in row for row in rows)]
     per_variant = []
     for variant in dict.fromkeys(row["variant"] for row in rows):
         chosen = [row for row in rows if row["variant"] == variant]
@@ -114,8 +122,8 @@ def summarize(scenario: Scenario, rows: list[dict]) -> dict:
             numbers = [v for v in values if isinstance(v, (int, float))]
             entry[f"{column}_mean"] = float(np.mean(numbers)) if numbers else None
             entry[f"{column}_max"] = float(np.max(numbers)) if numbers else None
-            if column == "kidnap_recovered_after_s":
-                entry["recovered_runs"] = len(numbers)
+            if column in NEVER_COLUMNS:
+                entry[f"{column}_runs"] = len(numbers)
         per_variant.append(entry)
     return {"scenario": scenario.name, "description": scenario.description, "columns": columns,
             "runs": rows, "variants": per_variant}
@@ -131,8 +139,9 @@ def summary_markdown(summary: dict) -> str:
               "| variant | runs | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
     for entry in summary["variants"]:
         cells = [f"{_format(entry[f'{c}_mean'])} / {_format(entry[f'{c}_max'])}" for c in columns]
-        if "recovered_runs" in entry:
-            cells[columns.index("kidnap_recovered_after_s")] += f" ({entry['recovered_runs']}/{entry['runs']} recovered)"
+        for column in NEVER_COLUMNS:
+            if f"{column}_runs" in entry:
+                cells[columns.index(column)] += f" ({entry[f'{column}_runs']}/{entry['runs']} runs)"
         lines.append(f"| {entry['variant']} | {entry['runs']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -157,8 +166,7 @@ def run_scenario(scenario: Scenario, out: Path, progress: bool = True) -> tuple[
                 interrupted = True
                 break
             rows.append({"variant": item.variant, "seed": item.seed, "folder": str(run_folder),
-                         **{k: result.metrics.get(k) for k in SUMMARY_COLUMNS + KIDNAP_COLUMNS
-                            if k in result.metrics}})
+                         **{k: result.metrics.get(k) for k in scenario.columns if k in result.metrics}})
             bar.update()
     summary = summarize(scenario, rows)
     summary["interrupted"] = interrupted

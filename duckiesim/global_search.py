@@ -1,9 +1,9 @@
 """Global localization from one laser scan and no prior: where in the map could this scan be?
 
 ``GlobalSearch(grid, config)`` precomputes, once per map:
-- a signed distance field of the map's surfaces at the grid's resolution (the faces between
-  occupied and other cells are its zero level; negative inside occupied cells), used for the fine
-  refinement and the final score;
+- a signed distance field of the map's surfaces at the grid's resolution (the faces between free
+  and other cells are its zero level; negative inside occupied and unknown cells), used for the
+  fine refinement and the final score;
 - a coarse likelihood field, exp(-d^2 / 2 sigma^2) of that distance sampled on a coarser grid, and
   a pyramid of max-pooled copies of it: level h holds, at each cell, the maximum over the
   2^h x 2^h cells above and to the right of it (Cartographer's precomputation grids, after Olson's
@@ -16,12 +16,12 @@
 1. subsamples the scan (``coarse_points`` points spread evenly along it, ranges up to
    ``coarse_max_range_m``);
 2. runs a vectorized branch and bound over (yaw, x, y): every yaw on a ``yaw_step_deg`` circle, all
-   blocks of 2^levels cells at the top; a beam search gives a lower bound first, then every node
-   whose bound is within ``keep_margin`` of it is split, level by level, down to single coarse
-   cells (whose score is then the coarse likelihood score);
+   blocks of 2^levels cells at the top; level by level, every node whose bound is within
+   ``keep_margin`` of the best leaf found so far (beam searches from the best nodes of each level
+   find good leaves early) is split into its four children, down to single coarse cells;
 3. suppresses non-maxima among the coarse leaves (``nms_distance_m`` / ``nms_yaw_deg``) and refines
-   the best ``refine_candidates`` with robust Gauss-Newton on the distance field (all candidates at
-   once), to about a centimetre;
+   the best ``refine_candidates`` places, each from its ``refine_starts`` best leaves, with robust
+   Gauss-Newton on the distance field (all starts at once), to a few millimetres;
 4. scores each refined pose on ``refine_points`` scan points: ``fit``, their mean likelihood
    exp(-d^2 / 2 score_sigma^2), times 1 - ``through_share``, the share of ``through_beams`` beams
    that pass through an occupied cell on their way (negative information: a scan from another
@@ -34,6 +34,12 @@ scores, and the caller should not trust the first one alone.
 
 All poses are ``map_T_laser``: the scan's points are in the laser frame. This is numerical core:
 numpy and scipy only.
+
+Limits: candidate positions need ``min_clearance_m`` of free space around the laser; points beyond
+``coarse_max_range_m`` only take part in the refinement and the score; yaw is searched in
+``yaw_step_deg`` steps, which the coarse likelihood's width must cover (points up to ~6 m away
+move 8 cm for 0.75 deg); a scan that sees one straight wall, or a corridor, fits many places
+equally: they come back as ambiguous, and the true one need not be among ``max_hypotheses``.
 """
 
 from __future__ import annotations
@@ -64,7 +70,8 @@ class GlobalSearchConfig:
     min_coarse_score: float = 0.1  # and never below this
     max_frontier: int = 60_000  # at most this many nodes per level (best bounds first)
     # fine stage: robust Gauss-Newton on the distance field, then the score
-    refine_candidates: int = 12  # distinct coarse leaves refined
+    refine_candidates: int = 12  # distinct places (coarse leaves after suppression) refined
+    refine_starts: int = 3  # ... each from its best this many leaves
     refine_points: int = 360  # scan points used by the refinement and the score
     refine_iterations: int = 12
     refine_kernel_m: tuple[float, ...] = (0.15, 0.08, 0.04, 0.03)  # Cauchy scale, annealed
@@ -86,7 +93,7 @@ class GlobalSearchConfig:
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"GlobalSearchConfig.{name} must be > 0, got {value}")
         for name in ("levels", "coarse_points", "beam_width", "max_frontier", "refine_candidates",
-                     "refine_points", "max_hypotheses"):
+                     "refine_starts", "refine_points", "max_hypotheses"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"GlobalSearchConfig.{name} must be >= 1")
         if self.refine_iterations < 0 or self.min_clearance_m < 0 or self.keep_margin < 0:
@@ -116,7 +123,7 @@ class SearchResult:
 
 
 def ambiguous(hypotheses, margin: float = GlobalSearchConfig.ambiguity_margin) -> bool:
-    """True if the runner-up scores within ``margin`` of the best (best first, as search returns)."""
+    """True if the runner-up scores within ``margin`` of the best (hypotheses best first)."""
     return len(hypotheses) >= 2 and hypotheses[1].score >= hypotheses[0].score - margin
 
 
@@ -223,14 +230,21 @@ class GlobalSearch:
         if len(leaves) == 0:
             return SearchResult([], False, stats)
         poses = self._leaf_poses(leaves)
-        keep = _non_maximum_suppression(poses, leaf_scores, config.nms_distance_m,
-                                        math.radians(config.nms_yaw_deg),
-                                        config.refine_candidates)
-        poses, coarse_scores = poses[keep], leaf_scores[keep]
+        # Gauss-Newton has local minima a few centimetres off (points drawn to the far side of
+        # a thin wall, or around a corner): start it from the best few leaves of each place.
+        starts = _non_maximum_suppression(poses, leaf_scores, config.nms_distance_m,
+                                          math.radians(config.nms_yaw_deg),
+                                          config.refine_candidates, config.refine_starts)
+        poses, coarse_scores = poses[starts], leaf_scores[starts]
         refined = self._refine(poses, fine)
         fit, inlier_share, rms = self._fit(refined, fine)
+        # starts that converged to the same pose need one through-the-wall check
+        unique = _non_maximum_suppression(refined, fit, 0.02, math.radians(0.5), len(refined))
+        refined, coarse_scores = refined[unique], coarse_scores[unique]
+        fit, inlier_share, rms = fit[unique], inlier_share[unique], rms[unique]
         through = self._through_share(refined, fine)
         score = fit * (1.0 - through)
+        stats["num_refined"] = len(starts)
         stats["t_refine_s"] = time.perf_counter() - start - stats["t_coarse_s"]
         keep = _non_maximum_suppression(refined, score, config.nms_distance_m,
                                         math.radians(config.nms_yaw_deg), max_hypotheses)
@@ -247,7 +261,8 @@ class GlobalSearch:
     def score(self, points_laser, map_T_laser) -> float:
         """The score ``search`` gives a pose (on the same kind of subsample), for comparisons."""
         points = np.asarray(points_laser, dtype=float).reshape(-1, 2)
-        points = _spread_along(points[np.all(np.isfinite(points), axis=1)], self.config.refine_points)
+        points = points[np.all(np.isfinite(points), axis=1)]
+        points = _spread_along(points, self.config.refine_points)
         pose = se2.compose(self._grid_T_map, np.asarray(map_T_laser, dtype=float))
         fit = self._fit(pose[None, :], points)[0][0]
         return float(fit * (1.0 - self._through_share(pose[None, :], points)[0]))
@@ -264,7 +279,7 @@ class GlobalSearch:
         return dr * self._wp + dc
 
     def _bounds(self, level: int, yaw_index, flat, offsets) -> np.ndarray:
-        """Mean coarse likelihood of the points at the nodes' corner cells, from pyramid ``level``."""
+        """Mean coarse likelihood of the points from the nodes' corner cells, pyramid ``level``."""
         values = self._likelihood_levels[level]
         count = offsets.shape[1]
         total = np.uint16 if count <= 257 else np.uint32
@@ -296,9 +311,9 @@ class GlobalSearch:
         bounds = self._bounds(top, yaw_index, flat, offsets)
         evaluated = [len(flat)]
 
-        # Then every node whose bound reaches the threshold, level by level. The threshold is the
-        # best leaf found so far less keep_margin; a beam search from the best nodes of each level
-        # finds good leaves early (the deeper the level, the better its best nodes).
+        # Level by level, split every node whose bound reaches the threshold: the best leaf found
+        # so far less keep_margin. A beam search from the best nodes of each level finds good
+        # leaves early (the deeper the level, the better its best nodes, the tighter the bound).
         lower = 0.0
         for level in range(top, 0, -1):
             lower = max(lower, self._beam_descent(level, yaw_index, flat, bounds, offsets))
@@ -378,6 +393,10 @@ class GlobalSearch:
             world = np.stack([rx + poses[:, 0:1], ry + poses[:, 1:2]], axis=-1)
             d, gx, gy = self._distance(world)
             weight = 1.0 / (1.0 + (d / kernel) ** 2)
+            # A point in free space whose nearest surface faces away from the laser (the far side
+            # of a thin wall, or of an obstacle) cannot be where its beam ended: it pulls the
+            # pose through the wall, so it does not count.
+            weight[(d > 0) & (gx * rx + gy * ry > 0)] = 0.0
             jacobian = np.stack([gx, gy, gy * rx - gx * ry], axis=-1)  # (K, M, 3)
             wj = jacobian * weight[..., None]
             hessian = np.einsum("kmi,kmj->kij", wj, jacobian)
@@ -407,9 +426,10 @@ class GlobalSearch:
     def _through_share(self, poses, points) -> np.ndarray:
         """Share of (up to through_beams of) the beams that cross an occupied cell before the end.
 
-        Samples every grid cell's length along each beam, from the laser to through_margin_m
-        short of its end; a cell is crossed if a sample falls in it (thin walls crossed at a
-        corner can slip between samples: this undercounts, never overcounts).
+        Samples each beam every grid resolution, from the laser to through_margin_m short of its
+        end; a cell is crossed if a sample falls in it (a beam that clips a cell's corner can slip
+        between samples: this undercounts, never overcounts). Unknown cells do not count: beams
+        cross them in grids whose obstacles are only partly outlined.
         """
         config = self.config
         if config.through_beams <= 0 or len(points) == 0:
@@ -466,17 +486,23 @@ def _spread_along(points: np.ndarray, count: int) -> np.ndarray:
     return points[index]
 
 
-def _non_maximum_suppression(poses, scores, distance_m, yaw_rad, limit) -> np.ndarray:
-    """Indices of the best poses, best first, none within distance_m and yaw_rad of a better one."""
+def _non_maximum_suppression(poses, scores, distance_m, yaw_rad, limit, per_place=1) -> np.ndarray:
+    """Indices of the best poses, best first, none within distance_m and yaw_rad of a better one.
+
+    With per_place > 1, each kept pose brings along the next best (per_place - 1) poses it
+    suppressed, right after it.
+    """
     order = np.argsort(-np.asarray(scores), kind="stable")
     poses = poses[order]
     alive = np.ones(len(order), dtype=bool)
-    keep = []
-    while len(keep) < limit and alive.any():
+    keep, places = [], 0
+    while places < limit and alive.any():
         i = int(np.argmax(alive))  # the best pose not yet suppressed
-        keep.append(order[i])
         close = (np.hypot(poses[:, 0] - poses[i, 0], poses[:, 1] - poses[i, 1]) < distance_m) & (
-            np.abs(se2.wrap_angle(poses[:, 2] - poses[i, 2])) < yaw_rad)
+            np.abs(se2.wrap_angle(poses[:, 2] - poses[i, 2])) < yaw_rad) & alive
+        close[i] = True
+        members = np.flatnonzero(close)  # in score order, i first
+        keep.extend(order[members[:per_place]])
         alive &= ~close
-        alive[i] = False
+        places += 1
     return np.array(keep, dtype=np.int64)

@@ -39,8 +39,8 @@ class Estimate:
 
 class EkfIcpLocalizer:
     def __init__(self, method: str, config: LocalizerConfig, robot, map_points: np.ndarray,
-                 registration_config: RegistrationConfig, initial_map_T_base: np.ndarray,
-                 initial_odom_T_base: np.ndarray | None = None):
+                 registration_config: RegistrationConfig, initial_map_T_base: np.ndarray | None,
+                 initial_odom_T_base: np.ndarray | None = None, grid=None):
         if method not in ("ekf-icp", "ekf-icp-seed"):
             raise ConfigError(f"unknown localizer method {method!r}")
         self.method = method
@@ -49,12 +49,21 @@ class EkfIcpLocalizer:
         self.registration = get_registration(registration_config, self.map_points)
         self.base_T_laser = robot.base_T_laser
         self.angles = robot.laser.angles
-        self.state = np.asarray(initial_map_T_base, dtype=float).copy()
+        self.grid = grid
+        self._extent = _map_extent(self.map_points)
+        self.lost = initial_map_T_base is None  # --initial-pose unknown: no prior at all
+        if self.lost and (method != "ekf-icp" or grid is None or not config.recovery.enabled):
+            raise ConfigError("an unknown initial pose needs the ekf-icp localizer with recovery enabled")
+        self.state = self._extent[0].copy() if self.lost else np.asarray(initial_map_T_base, dtype=float).copy()
         if method == "ekf-icp-seed":
             self.seed_motion = ekf.SeedMotion(config.seed_process_variance, 1.0)
             self.cov = self.seed_motion.prior_covariance()
         else:
-            self.cov = np.diag(np.square(config.initial_stddev))
+            self.cov = self._no_knowledge() if self.lost else np.diag(np.square(config.initial_stddev))
+        self._relocalizer = None
+        self._since_search = np.inf
+        self.relocalizations = 0
+        self._relocalized = False
         noise = config.motion_noise
         self.motion_noise = ekf.MotionNoise(noise.alpha1, noise.alpha2, noise.alpha3, noise.alpha4,
                                             noise.floor_position_var_per_s, noise.floor_yaw_var_per_s)
@@ -71,13 +80,16 @@ class EkfIcpLocalizer:
         c, s = np.cos(map_T_base[2]), np.sin(map_T_base[2])
         return np.array([[1.0, 0.0, -s * lx - c * ly], [0.0, 1.0, c * lx - s * ly], [0.0, 0.0, 1.0]])
 
-    def predict(self, odom_T_base: np.ndarray, cmd_vel: tuple[float, float], dt: float) -> None:
+    def predict(self, odom_T_base: np.ndarray, cmd_vel: tuple[float, float], dt: float) -> np.ndarray:
+        """Predict; returns the base motion the odometry reports since the last step."""
+        motion = np.zeros(3) if self._last_odom is None else se2.between(self._last_odom, odom_T_base)
         if self.method == "ekf-icp-seed":
             self.state, self.cov = self.seed_motion.predict(self.state, self.cov, cmd_vel[0], cmd_vel[1], dt)
         elif self._last_odom is not None:
             self.state, self.cov = ekf.predict_from_odometry(self.state, self.cov, self._last_odom, odom_T_base,
                                                              self.motion_noise, dt=dt)
         self._last_odom = np.asarray(odom_T_base, dtype=float)
+        return motion
 
     def correct(self, ranges: np.ndarray):
         """Register the scan and update; returns (accepted, registration result or None)."""
@@ -111,29 +123,97 @@ class EkfIcpLocalizer:
         return True, result
 
     def step(self, frame, cmd_vel: tuple[float, float], dt: float) -> Estimate:
-        self.predict(frame.odom_T_base, cmd_vel, dt)
-        accepted, result = self.correct(frame.ranges)
+        motion = self.predict(frame.odom_T_base, cmd_vel, dt)
+        self._since_search += dt
+        recovery = self.config.recovery
+        recovering = self.method == "ekf-icp" and recovery.enabled and self.grid is not None
+        if self.lost:
+            accepted, result = self._relocalize(frame.ranges, motion), None
+            if not accepted:
+                best = self._recovery().best_pose
+                self.state = best if best is not None else self.state
+                self.cov = self._no_knowledge()
+        else:
+            accepted, result = self.correct(frame.ranges)
+            if accepted:
+                self._relocalized = False  # confirmed by a regular correction
         if accepted:
             self._since_accepted, self._consecutive_failures = 0.0, 0
         else:
             self._since_accepted += dt
             self._consecutive_failures += 1
+        if recovering and not self.lost and self._consecutive_failures >= recovery.uncertain_after_failures:
+            # Sustained failures: look for the robot elsewhere (it may have been moved).
+            if self._relocalize(frame.ranges, motion, only_if_elsewhere=True):
+                self._since_accepted, self._consecutive_failures = 0.0, 0
+        if recovering and not self.lost and (self._since_accepted >= self.config.lost_after_s
+                                             or self._consecutive_failures >= self.config.lost_after_rejections):
+            self.lost = True  # say so, and stop claiming a pose the scans no longer support
+            self.cov = self._no_knowledge()
         return Estimate(self.state.copy(), self.cov.copy(), accepted, self.health(),
                         None if result is None else float(result.inlier_share),
                         None if result is None else result.inlier_mask)
 
+    def _recovery(self):
+        if self._relocalizer is None:
+            from duckiesim.global_search import GlobalSearch
+            from duckiesim.recovery import Relocalizer
+
+            self._relocalizer = Relocalizer(GlobalSearch(self.grid), self.registration, self.base_T_laser,
+                                            self.config.recovery)
+        return self._relocalizer
+
+    def _relocalize(self, ranges: np.ndarray, motion: np.ndarray, only_if_elsewhere: bool = False) -> bool:
+        """One relocalization step; True if the filter was restarted from a found pose."""
+        recovery = self.config.recovery
+        search_allowed = self._since_search >= recovery.search_interval_s
+        relocalizer = self._recovery()
+        searches = relocalizer.searches
+        found = relocalizer.step(scan_to_points(ranges, self.angles), motion, search_allowed)
+        if relocalizer.searches != searches:
+            self._since_search = 0.0
+        if found is None:
+            return False
+        jump = se2.between(self.state, found.map_T_base)
+        if only_if_elsewhere and np.hypot(jump[0], jump[1]) < recovery.min_jump_m \
+                and abs(jump[2]) < np.radians(recovery.min_jump_deg):
+            return False  # the search agrees with the filter: the failures were something else
+        # Restart the filter at the found pose with the registration's own covariance.
+        jacobian_inverse = np.linalg.inv(self._laser_jacobian(found.map_T_base))
+        self.state = found.map_T_base.copy()
+        self.cov = jacobian_inverse @ found.covariance_laser @ jacobian_inverse.T
+        self.cov = 0.5 * (self.cov + self.cov.T)
+        self.lost = False
+        self._relocalized = True  # "uncertain" until a regular correction confirms it
+        self.relocalizations += 1
+        return True
+
+    def _no_knowledge(self) -> np.ndarray:
+        """The covariance of a pose anywhere in the map, facing anywhere."""
+        half_extent = self._extent[1]
+        return np.diag([half_extent[0] ** 2, half_extent[1] ** 2, np.pi ** 2])
+
     def health(self) -> str:
         config = self.config
-        if self._since_accepted >= config.lost_after_s or self._consecutive_failures >= config.lost_after_rejections:
+        if self.lost:
             return "lost"
-        if self._since_accepted >= config.uncertain_after_s:
+        if (self._relocalized or self._since_accepted >= config.uncertain_after_s
+                or self._consecutive_failures >= config.recovery.uncertain_after_failures):
             return "uncertain"
         return "tracking"
 
     def counters(self) -> dict:
         return {"corrections_applied": self.applied, "corrections_rejected": self.rejected,
+                "relocalizations": self.relocalizations,
+                "global_searches": 0 if self._relocalizer is None else self._relocalizer.searches,
                 "corrections_skipped": int(sum(self.skipped.values())),
                 "corrections_skipped_by_reason": dict(sorted(self.skipped.items()))}
+
+
+def _map_extent(map_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centre pose, half extents) of the map's points."""
+    low, high = map_points.min(axis=0), map_points.max(axis=0)
+    return np.array([*(0.5 * (low + high)), 0.0]), 0.5 * (high - low)
 
 
 def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, information):
@@ -207,20 +287,22 @@ REFERENCE_LABEL = "rasterized from the world's geometry"
 def _map_surface_stddev(config, label: str, rasterized: bool) -> float | None:
     """The map's surface error: as configured; else as ``duckiesim map`` measured it against the
     world's true geometry (PREFIX.json beside the map); else resolution / sqrt(12)."""
+    if config.localization.map_surface_stddev_m is not None or rasterized:
+        return config.localization.map_surface_stddev_m
+    return _map_figure(label, "surface_points_stddev_m", None)
+
+
+def _map_figure(map_yaml: str, key: str, default):
+    """A figure ``duckiesim map`` wrote beside a map (PREFIX.json), if there is one."""
     import json
     from pathlib import Path
 
-    if config.localization.map_surface_stddev_m is not None or rasterized:
-        return config.localization.map_surface_stddev_m
-    figures = Path(label).with_suffix(".json")
-    if figures.is_file():
-        try:
-            value = json.loads(figures.read_text()).get("surface_points_stddev_m")
-        except (OSError, ValueError):
-            value = None
-        if isinstance(value, (int, float)) and value > 0:
-            return float(value)
-    return None
+    figures = Path(map_yaml).with_suffix(".json")
+    try:
+        value = json.loads(figures.read_text()).get(key) if figures.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        value = None
+    return float(value) if isinstance(value, (int, float)) and value >= 0 else default
 
 
 def make_localizer(config, robot, world) -> EkfIcpLocalizer:
@@ -228,14 +310,18 @@ def make_localizer(config, robot, world) -> EkfIcpLocalizer:
 
     grid, label = load_localization_map(config.map, world)
     rasterized = label == REFERENCE_LABEL
-    # a grid built from laser scans has its surfaces about one range stddev toward free space
-    offset = 0.0 if rasterized else robot.laser.noise_stddev
+    # a grid built from laser scans has its surfaces about one range stddev (of the laser that
+    # built it) toward free space
+    offset = 0.0 if rasterized else _map_figure(label, "laser_noise_stddev_m", robot.laser.noise_stddev)
     registration = RegistrationConfig(range_noise_stddev_m=max(robot.laser.noise_stddev, 1e-4),
                                       map_resolution_m=grid.resolution,
                                       min_relative_information=config.localization.min_relative_information,
                                       map_error_correlation_m=config.localization.map_error_correlation_m,
                                       map_surface_stddev_m=_map_surface_stddev(config, label, rasterized))
-    initial = world.spawn_map_T_base if config.initial_pose is None else np.array(config.initial_pose, dtype=float)
+    if config.initial_pose == "unknown":
+        initial = None
+    else:
+        initial = world.spawn_map_T_base if config.initial_pose is None else np.array(config.initial_pose, dtype=float)
     return EkfIcpLocalizer(config.localizer, config.localization, robot,
                            grid_to_points(grid, surface_offset_m=offset), registration,
-                           initial, initial_odom_T_base=np.zeros(3))
+                           initial, initial_odom_T_base=np.zeros(3), grid=grid)

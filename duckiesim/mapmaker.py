@@ -126,6 +126,7 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
         "seed": run_config.seed, "trajectory": run_config.trajectory, "sim_seconds": float(stamps[-1]),
         "wall_seconds": wall, "scans_used": len(stamps),
         **quality,
+        "laser_noise_stddev_m": laser.noise_stddev,  # of the laser that built the map
         "surface_points_bias_m": float(offsets.mean()),
         "surface_points_stddev_m": float(offsets.std()),
         "front_end_end_drift_m": float(errors[-1]),

@@ -110,3 +110,53 @@ def relative_drift(true_poses, est_poses) -> dict:
         "path_length_m": length,
         "drift_fraction": drift / length if length > 0.0 else None,
     }
+
+
+RECOVERED_M = 0.05  # "localized": position error under 5 cm
+WRONG_M = 0.5  # "wrong": position error over 0.5 m
+
+
+def _longest_run(mask: np.ndarray, stamps: np.ndarray) -> float:
+    """Longest stretch of consecutive True, in seconds (one sample counts one sample period)."""
+    if len(stamps) < 2 or not mask.any():
+        return 0.0
+    period = float(np.median(np.diff(stamps)))
+    padded = np.concatenate([[0], mask.astype(np.int8), [0]])
+    edges = np.diff(padded)
+    return float((np.nonzero(edges == -1)[0] - np.nonzero(edges == 1)[0]).max() * period)
+
+
+def health_metrics(stamps, true_poses, est_poses, health) -> dict:
+    """How the localizer's health matched the truth: time per state, the longest time it said
+    "tracking" while more than 0.5 m off, and when it first was tracking within 5 cm."""
+    error = trajectory_errors(true_poses, est_poses).position_error_m
+    health = np.asarray(health)
+    tracking = health == "tracking"
+    localized = np.nonzero(tracking & (error < RECOVERED_M))[0]
+    period = float(np.median(np.diff(stamps))) if len(stamps) > 1 else 0.0
+    return {
+        **{f"health_{state}_s": float((health == state).sum() * period) for state in ("tracking", "uncertain", "lost")},
+        "tracking_while_wrong_max_s": _longest_run(tracking & (error > WRONG_M), np.asarray(stamps)),
+        "localized_after_s": float(stamps[localized[0]] - stamps[0] + period) if len(localized) else None,
+    }
+
+
+def kidnap_metrics(stamps, true_poses, est_poses, health, kidnap_at: float) -> dict:
+    """What happened around a kidnapping: the error before it, its peak after, how soon the health
+    left "tracking", and when (if ever) the error came back under 5 cm for good."""
+    stamps = np.asarray(stamps)
+    error = trajectory_errors(true_poses, est_poses).position_error_m
+    health = np.asarray(health)
+    before, after = stamps < kidnap_at, stamps >= kidnap_at
+    recovered = noticed = None
+    if after.any():
+        above = np.nonzero(after & (error >= RECOVERED_M))[0]
+        last_bad = above[-1] if len(above) else np.nonzero(after)[0][0] - 1
+        if last_bad + 1 < len(stamps):
+            recovered = float(stamps[last_bad + 1] - kidnap_at)
+        left = np.nonzero(after & (health != "tracking"))[0]
+        noticed = float(stamps[left[0]] - kidnap_at) if len(left) else None
+    return {"kidnap_error_before_m": float(error[before].max()) if before.any() else None,
+            "kidnap_error_peak_m": float(error[after].max()) if after.any() else None,
+            "kidnap_noticed_after_s": noticed,
+            "kidnap_recovered_after_s": recovered, "final_error_m": float(error[-1])}

@@ -16,7 +16,8 @@ from duckiesim import config as configuration
 from duckiesim import outputs, tum
 from duckiesim.config import RunConfig
 from duckiesim.drive import EncoderNoise
-from duckiesim.metrics import relative_drift, trajectory_metrics
+from duckiesim.errors import ConfigError
+from duckiesim.metrics import health_metrics, kidnap_metrics, relative_drift, trajectory_metrics
 from duckiesim.robot import RobotDescription, load_robot
 from duckiesim.sim import SimConfig, Simulation
 from duckiesim.trajectories import Driver, make_driver
@@ -60,6 +61,20 @@ class Setup:
     localizer: object | None
 
 
+KIDNAP_MIN_DISTANCE_M = 2.0
+
+
+def _kidnap_target(kidnap, driver, map_T_base, rng) -> np.ndarray:
+    """Where a kidnapped robot is put: as given, or a random point of its path far from here."""
+    if kidnap.to is not None:
+        return np.array(kidnap.to, dtype=float)
+    if not hasattr(driver, "random_index"):
+        raise ConfigError("a random kidnap needs a scripted trajectory")
+    index = driver.random_index(rng, map_T_base, KIDNAP_MIN_DISTANCE_M)
+    driver.resume_at(index)
+    return driver.pose_at(index)
+
+
 def _extra_geom(extra) -> dict:
     import mujoco
 
@@ -72,15 +87,27 @@ def _extra_geom(extra) -> dict:
 def prepare(config: RunConfig, driver: Driver | None = None) -> Setup:
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()})
     start = None if config.start is None else np.array(config.start, dtype=float)
-    world = build_world(robot, config.world, start, config.world_changes.remove,
-                        tuple(_extra_geom(extra) for extra in config.world_changes.add))
+    changes = (config.world_changes.remove, tuple(_extra_geom(extra) for extra in config.world_changes.add))
     rng = np.random.default_rng(config.seed)
+    start_index = None
+    if config.random_start:
+        if driver is not None or config.trajectory in ("square", "figure8"):
+            raise ConfigError("random_start needs a route in the map frame (explore or a waypoint file)")
+        probe = build_world(robot, config.world, None, *changes)
+        route_driver = make_driver(config.trajectory, probe.spawn_map_T_base, probe.routes, probe.source)
+        if route_driver.route.frame != "map":
+            raise ConfigError("random_start needs a route in the map frame (explore or a waypoint file)")
+        start_index = route_driver.random_index(rng)
+        start = route_driver.pose_at(start_index)
+    world = build_world(robot, config.world, start, *changes)
     encoders = config.simulation.encoders
     sim_config = SimConfig(config.simulation.wheel_acceleration,
                            EncoderNoise(encoders.noise_stddev_per_rad, encoders.slip))
     simulation = Simulation(world, robot, rng, sim_config)
     if driver is None:
         driver = make_driver(config.trajectory, world.spawn_map_T_base, world.routes, world.source)
+        if start_index is not None:
+            driver.resume_at(start_index)
     localizer = None
     if config.localizer != "none":
         from duckiesim.localizer import make_localizer
@@ -110,7 +137,7 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
         kidnap = config.kidnap
         for index in range(total_scans):
             if kidnap is not None and simulation.time < kidnap.at <= simulation.time + period:
-                simulation.teleport(np.array(kidnap.to, dtype=float))
+                simulation.teleport(_kidnap_target(kidnap, driver, map_T_base, simulation.rng))
                 map_T_base = simulation.map_T_base()
             v, w = driver.command(simulation.time, map_T_base)
             simulation.set_cmd_vel(v, w)
@@ -166,29 +193,11 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         metrics.update(trajectory_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
                                           np.array(log.covariances), np.array(log.corrected)))
         metrics.update(setup.localizer.counters())
+        stamps, true, estimates = np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates)
+        metrics.update(health_metrics(stamps, true, estimates, np.array(log.health)))
         if config.kidnap is not None:
-            metrics.update(kidnap_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
-                                          config.kidnap.at))
+            metrics.update(kidnap_metrics(stamps, true, estimates, np.array(log.health), config.kidnap.at))
     return metrics
-
-
-RECOVERED_M = 0.05
-
-
-def kidnap_metrics(stamps, true, estimates, kidnap_at: float) -> dict:
-    """What happened around a kidnapping: the error before, its peak after, and when (if ever) it
-    came back under 5 cm for good."""
-    error = np.hypot(*(estimates[:, :2] - true[:, :2]).T)
-    before, after = stamps < kidnap_at, stamps >= kidnap_at
-    recovered = None
-    if after.any():
-        above = np.nonzero(after & (error >= RECOVERED_M))[0]
-        last_bad = above[-1] if len(above) else np.nonzero(after)[0][0] - 1
-        if last_bad + 1 < len(stamps):
-            recovered = float(stamps[last_bad + 1] - kidnap_at)
-    return {"kidnap_error_before_m": float(error[before].max()) if before.any() else None,
-            "kidnap_error_peak_m": float(error[after].max()) if after.any() else None,
-            "kidnap_recovered_after_s": recovered, "final_error_m": float(error[-1])}
 
 
 def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: bool = True) -> None:

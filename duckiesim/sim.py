@@ -53,6 +53,7 @@ class Simulation:
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.geometry = DiffDriveGeometry(robot.wheel_radius, robot.wheel_separation, robot.axle_x)
+        self.rng = rng  # the run's one generator: sensors, encoders and scripted events draw from it
         self.lidar = Lidar(self.model, robot.laser, rng)
         self.odometry = WheelOdometry(self.geometry, config.encoder_noise, rng)
         self._root_body = world.body_id(robot.root_link)

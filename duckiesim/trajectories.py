@@ -99,6 +99,28 @@ class PurePursuit:
         self._index = 0
         self._window = max(4, int(2.0 * route.lookahead / 0.05))
 
+    def pose_at(self, index: int) -> np.ndarray:
+        """The path's point ``index`` with the heading of the path there."""
+        path = self.path
+        following = path[min(index + 1, len(path) - 1)] if index + 1 < len(path) or not self.route.loop \
+            else path[0]
+        previous = path[index] if not np.allclose(following, path[index]) else path[max(index - 1, 0)]
+        direction = following - previous if not np.allclose(following, previous) else np.array([1.0, 0.0])
+        return np.array([*path[index], math.atan2(direction[1], direction[0])])
+
+    def random_index(self, rng: np.random.Generator, away_from=None, min_distance: float = 0.0) -> int:
+        """A random point of the path (at least ``min_distance`` from ``away_from``)."""
+        candidates = np.arange(len(self.path) - 1)
+        if away_from is not None:
+            far = np.linalg.norm(self.path[candidates] - np.asarray(away_from)[:2], axis=1) >= min_distance
+            candidates = candidates[far] if far.any() else candidates
+        return int(rng.choice(candidates))
+
+    def resume_at(self, index: int) -> None:
+        """Carry on from point ``index`` (after the robot was put there)."""
+        self._index = int(index)
+        self.finished = False
+
     def command(self, t: float, map_T_base: np.ndarray) -> tuple[float, float]:
         if self.finished:
             return 0.0, 0.0

@@ -1,12 +1,12 @@
-description: "The original's third experiment: at 20 s the robot is moved 2.6 m away and turned, without telling the filter; the table says whether and when the error came back under 5 cm."
+description: "The original's third experiment: at 10 s the robot is carried to a random point of its path at least 2 m away, without telling the filter. 40 trials over the default and office worlds; duckiesim's ekf-icp (which notices and relocalizes) beside the original's method."
 run:
-  world: default
-  trajectory: figure8
-  duration: 40.0
-  localizer: ekf-icp
-  kidnap: {at: 20.0, to: [2.0, -1.5, 1.5]}
-seeds: [0, 1, 2]
+  duration: 16.0
+  kidnap: {at: 10.0}
+seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+columns: [kidnap_error_before_m, kidnap_error_peak_m, kidnap_noticed_after_s, kidnap_recovered_after_s,
+          tracking_while_wrong_max_s, final_error_m, relocalizations, ate_rmse_m]
 variants:
-  - name: ekf-icp
-  - name: ekf-icp-seed
-    run: {localizer: ekf-icp-seed}
+  - {name: default/ekf-icp, run: {world: default, trajectory: figure8, localizer: ekf-icp}}
+  - {name: default/ekf-icp-seed, run: {world: default, trajectory: figure8, localizer: ekf-icp-seed}}
+  - {name: office/ekf-icp, run: {world: office, trajectory: explore, localizer: ekf-icp}}
+  - {name: office/ekf-icp-seed, run: {world: office, trajectory: explore, localizer: ekf-icp-seed}}

@@ -79,3 +79,37 @@ def test_corridor_does_not_diverge_and_the_axis_variance_grows():
     each_second = axis_variance[np.searchsorted(stamps, np.arange(2.0, 30.0, 1.0))]
     assert np.all(np.diff(each_second) > 0)
     assert np.all(covariances[:, 1, 1] < 1e-3)  # across the corridor it stays well known
+
+
+def test_kidnapping_is_noticed_and_recovered():
+    from duckiesim.config import Kidnap
+    from duckiesim.metrics import health_metrics, kidnap_metrics
+
+    setup, log = _run(duration=6.0, kidnap=Kidnap(at=3.0))
+    true, estimates = np.array(log.map_T_base), np.array(log.estimates)
+    assert np.hypot(*(true[np.searchsorted(log.stamps, 3.0)] - true[np.searchsorted(log.stamps, 3.0) - 1])[:2]) > 1.9
+    kidnap = kidnap_metrics(np.array(log.stamps), true, estimates, np.array(log.health), 3.0)
+    assert kidnap["kidnap_noticed_after_s"] <= 1.0
+    assert kidnap["kidnap_recovered_after_s"] <= 2.0 and kidnap["final_error_m"] < 0.05
+    assert health_metrics(np.array(log.stamps), true, estimates, np.array(log.health))["tracking_while_wrong_max_s"] <= 1.0
+    assert setup.localizer.counters()["relocalizations"] >= 1
+
+
+@pytest.mark.parametrize("world", ["default", "office"])
+def test_unknown_initial_pose_is_found(world):
+    from duckiesim.metrics import health_metrics
+
+    setup, log = _run(world=world, trajectory="explore", duration=3.0, random_start=True, initial_pose="unknown")
+    assert log.health[0] in ("lost", "uncertain")
+    figures = health_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
+                             np.array(log.health))
+    assert figures["localized_after_s"] is not None and figures["localized_after_s"] <= 3.0
+    assert figures["tracking_while_wrong_max_s"] == 0.0
+    errors = trajectory_errors(np.array(log.map_T_base), np.array(log.estimates))
+    assert errors.position_error_m[-1] < 0.05
+
+
+def test_random_starts_differ_by_seed_and_lie_on_the_route():
+    starts = [prepare(RunConfig(world="office", trajectory="explore", random_start=True, seed=seed,
+                                localizer="none")).world.spawn_map_T_base for seed in (0, 1)]
+    assert np.hypot(*(starts[0] - starts[1])[:2]) > 0.1
