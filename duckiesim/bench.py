@@ -131,12 +131,38 @@ def bench_mapping(quick: bool) -> dict:
             "map_front_end_us_per_scan": figures["front_end_us_per_scan"]}
 
 
+def bench_global_search(quick: bool) -> dict:
+    """Wall time of one global search on the office map, from scans at random free poses."""
+    from duckiesim import resources
+    from duckiesim.global_search import GlobalSearch
+    from duckiesim.maps import free_spot, load_map, raycast_grid
+
+    grid = load_map(resources.maps_dir() / "office.yaml")
+    search = GlobalSearch(grid)
+    rng = np.random.default_rng(0)
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 720)
+    seconds = []
+    for _ in range(5 if quick else 20):
+        x, y = free_spot(grid, 0.4, near=rng.uniform([-7.5, -5.5], [7.5, 5.5]))
+        map_T_laser = np.array([x, y, rng.uniform(-np.pi, np.pi)])
+        ranges = raycast_grid(grid, map_T_laser, angles, 30.0, unknown_is_occupied=True)
+        ranges = ranges + rng.normal(0.0, 0.01, ranges.shape)
+        valid = np.isfinite(ranges)
+        points = np.column_stack([ranges * np.cos(angles), ranges * np.sin(angles)])[valid]
+        began = time.perf_counter()
+        search.search(points)
+        seconds.append(time.perf_counter() - began)
+    return {"global_search_office_s_median": float(np.median(seconds)),
+            "global_search_office_s_max": float(np.max(seconds))}
+
+
 def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures = {}
     figures.update(bench_laser(quick))
     figures.update(bench_run(quick))
     figures.update(bench_localizer(quick))
     figures.update(bench_mapping(quick))
+    figures.update(bench_global_search(quick))
     for name, value in figures.items():
         print(f"{name:32s} {value:12.3f}" if isinstance(value, float) else f"{name:32s} {value:>12}")
     if json_path is not None:

@@ -10,7 +10,8 @@ def test_bench_writes_all_figures(tmp_path, capsys):
     figures = json.loads((tmp_path / "bench.json").read_text())
     for key in ("laser_vs_raw_ratio", "python_loop_vs_raw_ratio", "physics_step_us", "run_none_realtime_factor",
                 "localize_us_median", "localize_us_p95", "run_ekf_icp_realtime_factor", "map_default_wall_seconds",
-                "map_grid_update_us_per_scan", "map_front_end_us_per_scan"):
+                "map_grid_update_us_per_scan", "map_front_end_us_per_scan",
+                "global_search_office_s_median", "global_search_office_s_max"):
         assert figures[key] > 0, key
     assert figures["beams"] == 720
     assert "laser_vs_raw_ratio" in capsys.readouterr().out
