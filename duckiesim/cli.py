@@ -136,8 +136,6 @@ def _run_config(args):
         overrides["robot_args"] = {**base.robot_args, **dict(args.robot_args)}
     if args.packages:
         overrides["packages"] = {**base.packages, **dict(args.packages)}
-    if overrides.get("teleop"):
-        overrides.setdefault("localizer", base.localizer)
     return configuration.replace_nested(base, overrides)
 
 

@@ -14,6 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from duckiesim import se2
+from duckiesim.metrics import NEES_BOUND_99
 
 
 class Viz(Protocol):
@@ -149,7 +150,7 @@ class RerunViz:
             stream.log("errors/yaw_sigma3", rr.Scalars(3.0 * np.sqrt(estimate.covariance[2, 2])))
             nees = float(error @ np.linalg.solve(estimate.covariance, error))
             stream.log("consistency/nees", rr.Scalars(nees))
-            stream.log("consistency/chi2_99", rr.Scalars(11.345))
+            stream.log("consistency/chi2_99", rr.Scalars(NEES_BOUND_99))
             stream.log("localizer/corrected", rr.Scalars(float(estimate.corrected)))
             if estimate.inlier_share is not None:
                 stream.log("localizer/inlier_share", rr.Scalars(float(estimate.inlier_share)))

@@ -4,7 +4,7 @@ run:
   trajectory: explore
   random_start: true
 seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
-columns: [localized_after_s, tracking_while_wrong_max_s, final_error_m, relocalizations, ate_rmse_m]
+columns: [localized_after_s, tracking_while_wrong_max_s, relocalizations, ate_rmse_m, ate_max_m]
 variants:
   - {name: default/ekf-icp, run: {world: default, localizer: ekf-icp, initial_pose: unknown}}
   - {name: default/ekf-icp-seed, run: {world: default, localizer: ekf-icp-seed, initial_pose: [0.0, 0.0, 0.0]}}
