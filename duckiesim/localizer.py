@@ -9,7 +9,10 @@ a chi-square gate. Faults (no valid beam, too few correspondences, a rejected in
 correction and are counted by reason; the filter keeps predicting.
 
 Health (tracking / uncertain / lost) comes from sustained evidence: how long since the last
-accepted correction, and how many consecutive scans failed or were gated out.
+accepted correction, and how many consecutive scans failed or were gated out. With ``ekf-icp``,
+sustained failures start a global search (duckiesim/recovery.py); a pose found elsewhere restarts
+the filter with the registration's covariance. Once lost (or with ``--initial-pose unknown``), the
+reported covariance spans the whole map until a relocalization succeeds.
 """
 
 from __future__ import annotations

@@ -17,11 +17,11 @@ from duckiesim import se2
 @dataclass(frozen=True)
 class FrontEndConfig:
     voxel_size_m: float = 0.05
-    max_points_per_voxel: int = 8
+    max_points_per_voxel: int = 4
     max_correspondence_m: float = 0.25
     kernel_m2: float = 0.002
-    max_iterations: int = 100
-    convergence: float = 1e-5
+    max_iterations: int = 30  # from the odometry's guess it converges in a few
+    convergence: float = 1e-4
     min_points: int = 30
     scan_voxel_m: float = 0.02  # registration uses one point per voxel of this size (dense near)
     keyframe_distance_m: float = 0.1  # add a scan to the map after this much motion ...
