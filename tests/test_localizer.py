@@ -113,3 +113,32 @@ def test_random_starts_differ_by_seed_and_lie_on_the_route():
     starts = [prepare(RunConfig(world="office", trajectory="explore", random_start=True, seed=seed,
                                 localizer="none")).world.spawn_map_T_base for seed in (0, 1)]
     assert np.hypot(*(starts[0] - starts[1])[:2]) > 0.1
+
+
+SYMMETRIC_ROOM = """<mujoco model="symmetric_room">
+  <worldbody>
+    <geom name="floor" type="plane" size="4 3 0.1"/>
+    <geom name="north" type="box" pos="0 2.05 0.25" size="3.1 0.05 0.25"/>
+    <geom name="south" type="box" pos="0 -2.05 0.25" size="3.1 0.05 0.25"/>
+    <geom name="east" type="box" pos="3.05 0 0.25" size="0.05 2.0 0.25"/>
+    <geom name="west" type="box" pos="-3.05 0 0.25" size="0.05 2.0 0.25"/>
+    <site name="spawn" pos="-1.0 -0.6 0" euler="0 0 0"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_a_symmetric_room_is_never_claimed_with_confidence(tmp_path):
+    """A bare rectangle looks the same turned by 180 degrees: the localizer must not pick one twin
+    and call it tracking; it keeps both hypotheses and stays lost (or, by luck, right)."""
+    from duckiesim.metrics import health_metrics
+
+    (tmp_path / "room.xml").write_text(SYMMETRIC_ROOM)
+    (tmp_path / "loop.yaml").write_text("waypoints: [[-1.0, -0.6], [1.0, -0.6], [1.0, 0.6], [-1.0, 0.6]]\n"
+                                        "loop: true\nspeed: 0.3\n")
+    setup, log = _run(world=str(tmp_path / "room.xml"), trajectory=str(tmp_path / "loop.yaml"), duration=6.0,
+                      initial_pose="unknown")
+    figures = health_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
+                             np.array(log.health))
+    assert figures["tracking_while_wrong_max_s"] == 0.0
+    assert setup.localizer.counters()["global_searches"] >= 1

@@ -88,3 +88,9 @@ def test_a_bad_localization_map_exits_2(tmp_path, capsys):
     path = _write_map(tmp_path, "broken", GOOD.replace("[0, 0, 0]", "[0, zero, 0]"))
     code = main(["run", "--no-progress", "--localizer", "ekf-icp", "--map", str(path), "--duration", "1"])
     assert code == 2 and "broken.yaml" in capsys.readouterr().err
+
+
+def test_map_command_rejects_a_bad_resolution(tmp_path, capsys):
+    assert main(["map", "--resolution", "0", "--out", str(tmp_path / "m"), "--no-progress"]) == 2
+    assert "--resolution must be positive" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
