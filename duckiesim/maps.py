@@ -18,9 +18,7 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import re
-import uuid
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -31,6 +29,7 @@ from scipy import ndimage
 
 from duckiesim import se2
 from duckiesim.errors import MapError
+from duckiesim.outputs import atomic_write_bytes
 
 UNKNOWN, FREE, OCCUPIED = -1, 0, 100
 MODES = ("trinary", "scale", "raw")
@@ -401,8 +400,8 @@ def save_map(grid: OccupancyGrid, prefix) -> Path:
         f"occupied_thresh: {_yaml_float(grid.occupied_thresh)}\n"
         f"free_thresh: {_yaml_float(grid.free_thresh)}\n")
     try:
-        _atomic_write(image_path, image_bytes)
-        _atomic_write(yaml_path, yaml_text.encode())
+        atomic_write_bytes(image_path, image_bytes)
+        atomic_write_bytes(yaml_path, yaml_text.encode())
     except OSError as error:
         raise MapError(f"{prefix}: cannot write map ({_one_line(error)})") from None
     return yaml_path
@@ -466,21 +465,6 @@ def _yaml_float(value: float) -> str:
             exponent = "+" + exponent
         text = f"{mantissa}e{exponent}"
     return text
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
-    # os.open with 0o666 honours the umask, unlike mkstemp's 0o600.
-    descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(descriptor, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
 
 
 # --- true geometry -> grid (reference maps and tests) ----------------------------------------

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-import yaml
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
@@ -154,13 +153,9 @@ class PurePursuit:
 
 
 def load_route_file(path: Path) -> Route:
-    if not path.is_file():
-        raise ConfigError(f"{path}: waypoint file not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {str(error).splitlines()[0]}") from None
-    return Route.from_dict(data, str(path))
+    from duckiesim.config import load_yaml
+
+    return Route.from_dict(load_yaml(path), str(path))
 
 
 def make_driver(trajectory: str, start_map_T_base: np.ndarray, world_routes: dict, world_source: str) -> PurePursuit:
