@@ -75,19 +75,10 @@ def _kidnap_target(kidnap, driver, map_T_base, rng) -> np.ndarray:
     return driver.pose_at(index)
 
 
-def _extra_geom(extra) -> dict:
-    import mujoco
-
-    kind = mujoco.mjtGeom.mjGEOM_BOX if extra.kind == "box" else mujoco.mjtGeom.mjGEOM_CYLINDER
-    size = [extra.size[0], extra.size[1], 0.3] if extra.kind == "box" else [extra.size[0], 0.3, 0]
-    return dict(name=extra.name, type=kind, pos=[extra.x, extra.y, 0.3], size=size,
-                quat=[np.cos(extra.yaw / 2), 0, 0, np.sin(extra.yaw / 2)])
-
-
 def prepare(config: RunConfig, driver: Driver | None = None) -> Setup:
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()})
     start = None if config.start is None else np.array(config.start, dtype=float)
-    changes = (config.world_changes.remove, tuple(_extra_geom(extra) for extra in config.world_changes.add))
+    changes = (config.world_changes.remove, config.world_changes.add)
     rng = np.random.default_rng(config.seed)
     start_index = None
     if config.random_start:

@@ -177,10 +177,11 @@ def _routes(path: Path) -> dict:
 
 def build_world(robot: RobotDescription, world: str | Path | None = None,
                 start: np.ndarray | None = None, remove_geoms: tuple[str, ...] = (),
-                extra_geoms: tuple[dict, ...] = ()) -> World:
+                add_obstacles: tuple = ()) -> World:
     """Compose the world and the robot at ``start`` (default: the world's spawn pose).
 
-    ``remove_geoms`` / ``extra_geoms`` change the world without changing its map (experiments).
+    ``remove_geoms`` (names) / ``add_obstacles`` (``config.ExtraObstacle``) change the world
+    without changing its map (experiments).
     """
     path = resolve_world(world)
     spec = _load_world_spec(path)
@@ -191,8 +192,8 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
         if geom is None:
             raise WorldError(f"{path}: no geom named '{name}' to remove")
         spec.delete(geom)
-    for extra in extra_geoms:
-        spec.worldbody.add_geom(**extra)
+    for extra in add_obstacles:
+        _add_obstacle(spec, extra)
     if not any(g.type == mujoco.mjtGeom.mjGEOM_PLANE for g in spec.worldbody.geoms):
         spec.worldbody.add_geom(name="duckiesim_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
     prefix = f"{robot.name}/"
@@ -217,6 +218,15 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
                    routes=_routes(path), robot_prefix=prefix)
     _check_start_is_free(result, data, map_T_base)
     return result
+
+
+def _add_obstacle(spec: mujoco.MjSpec, extra) -> None:
+    """A 0.6 m tall box or cylinder standing on the floor."""
+    box = extra.kind == "box"
+    spec.worldbody.add_geom(name=extra.name, type=mujoco.mjtGeom.mjGEOM_BOX if box else mujoco.mjtGeom.mjGEOM_CYLINDER,
+                            pos=[extra.x, extra.y, 0.3],
+                            size=[extra.size[0], extra.size[1], 0.3] if box else [extra.size[0], 0.3, 0.0],
+                            quat=[np.cos(extra.yaw / 2), 0.0, 0.0, np.sin(extra.yaw / 2)])
 
 
 def _check_start_is_free(world: World, data: mujoco.MjData, map_T_base: np.ndarray) -> None:

@@ -43,3 +43,17 @@ def test_wheel_data_links_point_at_the_shipped_folders():
     for kind in ("models", "worlds", "maps", "experiments"):
         link = package / "_data" / kind
         assert link.resolve() == (package.parent / kind).resolve()
+
+
+def test_world_changes_reach_the_simulation_but_not_the_map(mybot):
+    from duckiesim.config import ExtraObstacle
+
+    world = build_world(mybot, "default", remove_geoms=("box_ne",),
+                        add_obstacles=(ExtraObstacle(name="crate", x=1.0, y=0.0, size=(0.2, 0.2)),))
+    names = {o.name for o in world.obstacles}
+    assert "box_ne" not in names and "crate" in names
+    simulation = Simulation(world, mybot, np.random.default_rng(0))
+    true = simulation.lidar.true_ranges(simulation.data, simulation.world_T_laser())
+    ahead = np.argmin(np.abs(mybot.laser.angles))
+    # laser 0.15 m ahead of the spawn at the origin, the crate's face at x = 0.8
+    assert true[ahead] == pytest.approx(0.65 / np.cos(mybot.laser.angles[ahead]), abs=1e-6)
