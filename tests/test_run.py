@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import yaml
 
+from duckiesim import resources
 from duckiesim.cli import main
+from duckiesim.robot import expand_xacro
 from duckiesim.tum import read_tum
 
 WALL_CLOCK_KEYS = {"wall_seconds", "realtime_factor"}
@@ -64,11 +66,23 @@ NOT_MJCF = '<robot name="r"/>'
     (["--duration", "-1"], "duration must be positive"),
     (["--trajectory", "zigzag"], "unknown trajectory 'zigzag'"),
     (["--config", "{tmp}/unknown_key.yaml"], "unknown key 'speeed'"),
+    (["--robot", "{tmp}/no_wheels.urdf"], "continuous"),
+    (["--robot", "{tmp}/no_laser.urdf"], "no Gazebo ray sensor"),
+    (["--robot", "{tmp}/missing_include.xacro"], "nowhere.xacro"),
+    (["--robot", "{tmp}/unknown_package.xacro"], "unknown package 'ghost'"),
 ])
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, args, message):
     (tmp_path / "bad.xacro").write_text(BAD_XACRO)
     (tmp_path / "not_mjcf.xml").write_text(NOT_MJCF)
     (tmp_path / "unknown_key.yaml").write_text("speeed: 3\n")
+    urdf = expand_xacro(resources.default_robot())
+    (tmp_path / "no_wheels.urdf").write_text(urdf.replace('type="continuous"', 'type="fixed"'))
+    (tmp_path / "no_laser.urdf").write_text(urdf.replace('type="ray"', 'type="camera"'))
+    xacro_ns = 'xmlns:xacro="http://www.ros.org/wiki/xacro"'
+    (tmp_path / "missing_include.xacro").write_text(
+        f'<robot name="r" {xacro_ns}><xacro:include filename="nowhere.xacro"/></robot>')
+    (tmp_path / "unknown_package.xacro").write_text(
+        f'<robot name="r" {xacro_ns}><xacro:include filename="$(find ghost)/a.xacro"/></robot>')
     out = tmp_path / "out"
     code = main(["run", "--no-progress", "--out", str(out), *[a.format(tmp=tmp_path) for a in args]])
     error = capsys.readouterr().err.strip().splitlines()
