@@ -104,3 +104,25 @@ def test_urdf_command_writes_the_expanded_robot(tmp_path):
     assert main(["urdf", "-o", str(tmp_path / "mybot.urdf"), "--arg", "samples=360"]) == 0
     text = (tmp_path / "mybot.urdf").read_text()
     assert "<samples>360</samples>" in text and "left_wheel_hinge" in text and "xacro:" not in text
+
+
+def test_ctrl_c_during_a_run_writes_whole_files_of_the_part_that_ran(tmp_path, capsys, monkeypatch):
+    from duckiesim.sim import Simulation
+
+    real_advance, calls = Simulation.advance_to_next_scan, []
+
+    def advance_then_interrupt(self):
+        calls.append(1)
+        if len(calls) == 50:
+            raise KeyboardInterrupt
+        return real_advance(self)
+
+    monkeypatch.setattr(Simulation, "advance_to_next_scan", advance_then_interrupt)
+    code = main(["run", "--duration", "10", "--no-progress", "--out", str(tmp_path / "out")])
+    assert code == 130
+    assert "files of the part that ran are in" in capsys.readouterr().err
+    stamps, _ = read_tum(tmp_path / "out" / "groundtruth.tum")
+    assert len(stamps) == 49
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["interrupted"] is True and metrics["scans"] == 49
+    assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no temporary left
