@@ -45,7 +45,7 @@ class LocalizerConfig:
     lost_after_s: float = 1.0  # ... for this long, or this many consecutive rejections: "lost"
     lost_after_rejections: int = 40
     # The map's surface error is shared by the points of a stretch of wall (its sub-cell offset):
-    map_error_correlation_m: float = 1.5  # m; 1.0 gave a registration NEES of 5.0, 1.5 gives 3.9
+    map_error_correlation_m: float = 1.0  # m: registration NEES 2.7 on the shipped default map
     map_surface_stddev_m: float | None = None  # None: resolution / sqrt(12)
     # A direction with less information than this share of the best one counts as unmeasured: on
     # a real grid a corridor's walls look slightly tilted and leak ~4e-4 along the axis, which
