@@ -18,7 +18,8 @@ EXIT_INTERRUPTED = 130
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, no usage block: scripts parse it
-        raise DuckiesimError(f"{self.prog.split(' ', 1)[-1]}: {message}")
+        command = self.prog.split(" ", 1)[1] if " " in self.prog else ""
+        raise DuckiesimError(f"{command}: {message}" if command else message)
 
 
 def _pose(text: str) -> tuple[float, float, float]:

@@ -126,3 +126,8 @@ def test_ctrl_c_during_a_run_writes_whole_files_of_the_part_that_ran(tmp_path, c
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["interrupted"] is True and metrics["scans"] == 49
     assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_no_command_is_one_line_too(capsys):
+    assert main([]) == 2
+    assert capsys.readouterr().err.strip() == "duckiesim: error: the following arguments are required: command"
