@@ -61,7 +61,7 @@ class RerunViz:
             Path(rrd_path).parent.mkdir(parents=True, exist_ok=True)
             self.stream.save(str(rrd_path))
         elif spawn:
-            self.stream.spawn()
+            self._spawn_viewer()
         self._true_path: list = []
         self._estimate_path: list = []
         self._odometry_path: list = []
@@ -70,6 +70,27 @@ class RerunViz:
         self._base_T_laser = None
         self._start = None
         self._health = None
+
+    def _spawn_viewer(self) -> None:
+        """Start the viewer that rerun-sdk installs beside this Python (a venv's bin need not be
+        on PATH), or say in one line why not."""
+        import shutil
+        import sys
+
+        from duckiesim.errors import DuckiesimError
+
+        import os
+
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise DuckiesimError("--spawn needs a display (DISPLAY is not set); use --rrd FILE instead")
+        beside = Path(sys.executable).parent / "rerun"
+        executable = str(beside) if beside.exists() else shutil.which("rerun")
+        if executable is None:
+            raise DuckiesimError("--spawn: no rerun viewer found (pip install rerun-sdk); use --rrd FILE instead")
+        try:
+            self.rr.spawn(executable_path=executable, recording=self.stream)
+        except (RuntimeError, OSError) as error:
+            raise DuckiesimError(f"--spawn: cannot start the rerun viewer: {error}; use --rrd FILE instead") from None
 
     def _send_layout(self) -> None:
         """Open on the map beside the plots, with no fiddling."""
@@ -171,5 +192,6 @@ class RerunViz:
         stream.log("world/scan", rr.Points3D(_polygon3(points, closed=False), radii=0.015, colors=colors))
 
     def close(self) -> None:
-        self.stream.flush()
+        # bounded: a viewer that went away must not hang the end of a run
+        self.stream.flush(timeout_sec=10.0)
         self.stream.disconnect()

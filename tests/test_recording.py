@@ -59,3 +59,10 @@ def test_metrics_ate_equals_evo_ape_on_the_written_files(recorded_run):
     assert ours["ate_max_m"] == pytest.approx(ape.get_statistic(evo_metrics.StatisticsType.max), abs=1e-8)
     estimate_npz = np.load(out / "estimate.npz")
     assert estimate_npz["covariances"].shape == (120, 3, 3) and estimate_npz["corrected"].dtype == bool
+
+
+def test_spawn_without_a_display_is_a_clear_error(capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["run", "--spawn", "--duration", "1", "--no-progress"]) == 2
+    assert "--spawn needs a display" in capsys.readouterr().err
