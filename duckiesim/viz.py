@@ -8,6 +8,7 @@ the ``sim_time`` and ``scan`` timelines.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Protocol
 
@@ -192,6 +193,10 @@ class RerunViz:
         stream.log("world/scan", rr.Points3D(_polygon3(points, closed=False), radii=0.015, colors=colors))
 
     def close(self) -> None:
-        # bounded: a viewer that went away must not hang the end of a run
-        self.stream.flush(timeout_sec=10.0)
+        # bounded, and a viewer that went away (closed, or no GPU) must not cost the run its files
+        try:
+            self.stream.flush(timeout_sec=10.0)
+        except RuntimeError as error:
+            logging.getLogger(__name__).warning("the rerun viewer went away before the end of the run (%s)",
+                                                str(error).splitlines()[0])
         self.stream.disconnect()
