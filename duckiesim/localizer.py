@@ -117,8 +117,9 @@ class EkfIcpLocalizer:
             self.rejected += 1
             return False, result
         if self.method == "ekf-icp":
+            directions = _directions(information)
             state, cov = _no_news_where_unmeasured(self.state, self.cov, update.state,
-                                                   _floor_covariance(update.cov, information), information)
+                                                   _floor_covariance(update.cov, directions), directions)
         else:
             state, cov = update.state, update.cov
         self.state, self.cov = state, cov
@@ -219,7 +220,13 @@ def _map_extent(map_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array([*(0.5 * (low + high)), 0.0]), 0.5 * (high - low)
 
 
-def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, information):
+def _directions(information: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigen-decomposition of a measurement's information and which directions it measures."""
+    values, vectors = np.linalg.eigh(information)
+    return values, vectors, values > 1e-9 * max(values[-1], 1e-300)
+
+
+def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, directions):
     """No update may move the estimate or shrink its variance along a direction the scan does
     not measure.
 
@@ -227,8 +234,8 @@ def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, information):
     but on a real grid that direction tilts a little from scan to scan with the map's noise, and
     40 updates a second would add those slivers up into a confident, wrong position along the axis.
     """
-    values, vectors = np.linalg.eigh(information)
-    unmeasured = vectors[:, values <= 1e-9 * max(values[-1], 1e-300)]
+    _, vectors, measured = directions
+    unmeasured = vectors[:, ~measured]
     if unmeasured.shape[1] == 0:
         return state, cov
     change = state - prior_state
@@ -243,7 +250,7 @@ def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, information):
     return state, cov
 
 
-def _floor_covariance(cov: np.ndarray, information: np.ndarray) -> np.ndarray:
+def _floor_covariance(cov: np.ndarray, directions) -> np.ndarray:
     """Keep the posterior no more certain than one scan's registration, in the directions it measures.
 
     Most of a registration's error comes from the map (a wall's sub-cell offset), and that error is
@@ -251,8 +258,7 @@ def _floor_covariance(cov: np.ndarray, information: np.ndarray) -> np.ndarray:
     would shrink the covariance far below the true error (a NEES in the hundreds here). Perfectly
     correlated measurements add no knowledge, so one scan's covariance is the floor.
     """
-    values, vectors = np.linalg.eigh(information)
-    measured = values > 1e-9 * max(values[-1], 1e-300)
+    values, vectors, measured = directions
     if not measured.any():
         return cov
     basis = vectors[:, measured]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from duckiesim import config as configuration
-from duckiesim import outputs, tum
+from duckiesim import outputs, se2, tum
 from duckiesim.config import RunConfig
 from duckiesim.drive import EncoderNoise
 from duckiesim.errors import ConfigError
@@ -59,6 +59,12 @@ class Setup:
     simulation: Simulation
     driver: Driver
     localizer: object | None
+
+    def odometry_in_map(self, log: "RunLog") -> np.ndarray:
+        """(N, 3) odometry in the map frame, anchored at the true start like a ROS odom frame
+        whose origin is where the robot was switched on."""
+        start = self.world.spawn_map_T_base
+        return np.array([se2.compose(start, pose) for pose in log.odom_T_base]).reshape(-1, 3)
 
 
 KIDNAP_MIN_DISTANCE_M = 2.0
@@ -193,16 +199,10 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
 
 def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: bool = True) -> None:
     """Every file of a run, each written whole."""
-    from duckiesim import se2
-
     out.mkdir(parents=True, exist_ok=True)
     stamps = np.array(log.stamps, dtype=float)
     tum.write_tum(out / "groundtruth.tum", stamps, np.array(log.map_T_base).reshape(-1, 3))
-    # Odometry is reported in the map frame, anchored at the true start like a ROS odom frame
-    # whose origin is where the robot was switched on.
-    start = setup.world.spawn_map_T_base
-    odometry_map = np.array([se2.compose(start, pose) for pose in log.odom_T_base]).reshape(-1, 3)
-    tum.write_tum(out / "odometry.tum", stamps, odometry_map)
+    tum.write_tum(out / "odometry.tum", stamps, setup.odometry_in_map(log))
     if log.estimates:
         tum.write_tum(out / "estimate.tum", stamps, np.array(log.estimates))
         outputs.write_npz(out / "estimate.npz", stamps=stamps, poses=np.array(log.estimates),
