@@ -86,7 +86,7 @@ def bench_laser(quick: bool) -> dict:
 
 def bench_run(quick: bool) -> dict:
     from duckiesim.config import RunConfig
-    from duckiesim.run import execute, prepare
+    from duckiesim.runner import execute, prepare
 
     duration = 10.0 if quick else 60.0
     setup = prepare(RunConfig(duration=duration, localizer="none"))
@@ -98,7 +98,7 @@ def bench_run(quick: bool) -> dict:
 def bench_localizer(quick: bool) -> dict:
     """Per-scan localization time (predict + register + update), and a whole run's realtime factor."""
     from duckiesim.config import RunConfig
-    from duckiesim.run import execute, prepare
+    from duckiesim.runner import execute, prepare
 
     duration = 10.0 if quick else 60.0
     setup = prepare(RunConfig(duration=duration, localizer="ekf-icp"))
@@ -121,10 +121,10 @@ def bench_localizer(quick: bool) -> dict:
 def bench_mapping(quick: bool) -> dict:
     """Wall seconds to map the default world from a 120 s exploration, and the per-scan costs."""
     from duckiesim.config import RunConfig
-    from duckiesim.mapmaker import MapConfig, build_map
+    from duckiesim.mapmaker import build_map
 
     duration = 30.0 if quick else 120.0
-    figures = build_map(RunConfig(world="default", trajectory="explore", duration=duration), MapConfig(), None,
+    figures = build_map(RunConfig(world="default", trajectory="explore", duration=duration), None,
                         progress=False)
     return {"map_default_sim_seconds": figures["sim_seconds"], "map_default_wall_seconds": figures["wall_seconds"],
             "map_grid_update_us_per_scan": figures["grid_update_us_per_scan"],
@@ -134,7 +134,7 @@ def bench_mapping(quick: bool) -> dict:
 def bench_global_search(quick: bool) -> dict:
     """Wall time of one global search on the office map, from scans at random free poses."""
     from duckiesim import resources
-    from duckiesim.global_search import GlobalSearch
+    from duckiesim.localization.global_search import GlobalSearch
     from duckiesim.maps import free_spot, load_map, raycast_grid
 
     grid = load_map(resources.maps_dir() / "office.yaml")

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import re
 import sys
 from pathlib import Path
 
@@ -22,14 +24,24 @@ class _Parser(argparse.ArgumentParser):
         raise DuckiesimError(f"{command}: {message}" if command else message)
 
 
+# A pose value may start with '-' (``--start -1,2,0``): argparse takes such a word for an option
+# unless it "looks like a negative number", and before Python 3.13 only a bare number does. The run
+# and map parsers get the test of later Pythons (a '-' then a digit, or '.' and a digit), widened to
+# -inf/-nan so that those reach _pose and its clear message; none of their options looks like that.
+_NEGATIVE_VALUE = re.compile(r"-\.?\d|-(inf|nan)", re.IGNORECASE)
+
+
 def _pose(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
     try:
         if len(parts) != 3:
             raise ValueError
-        return tuple(float(p) for p in parts)
+        pose = tuple(float(p) for p in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X,Y,YAW (three numbers), got {text!r}") from None
+    if not all(math.isfinite(value) for value in pose):
+        raise argparse.ArgumentTypeError(f"expected X,Y,YAW (three finite numbers), got {text!r}")
+    return pose
 
 
 def _pose_or_unknown(text: str):
@@ -48,6 +60,12 @@ def _robot_options(parser: argparse.ArgumentParser) -> None:
                         metavar="NAME=VALUE", help="xacro argument (repeatable)")
     parser.add_argument("--package", dest="packages", action="append", type=_name_value, default=None,
                         metavar="NAME=DIR", help="resolve $(find NAME) and package://NAME/ to DIR (repeatable)")
+
+
+def _localizer_names() -> list[str]:
+    from duckiesim.localization import registry
+
+    return [registry.NONE, *registry.available()]
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -71,9 +89,11 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=float, default=None, help="simulated seconds (default 60)")
     run.add_argument("--seed", type=int, default=None, help="seed of the run's one random generator")
     run.add_argument("--start", type=_pose, default=None, metavar="X,Y,YAW", help="true start pose")
-    run.add_argument("--localizer", default=None, choices=("none", "ekf-icp", "ekf-icp-seed"))
+    run.add_argument("--localizer", default=None, metavar="NAME|module:Class",
+                     help=f"{' | '.join(_localizer_names())} (default ekf-icp), or a plug-in's module:Class")
     run.add_argument("--initial-pose", type=_pose_or_unknown, default=None, metavar="X,Y,YAW|unknown",
                      help="start pose told to the localizer (default: the true start; unknown: no prior)")
+    run._negative_number_matcher = _NEGATIVE_VALUE  # --start/--initial-pose -1,2,0 (see _NEGATIVE_VALUE)
     run.add_argument("--save-scans", action="store_const", const=True, default=None, help="write scans.npz")
     run.add_argument("--out", default=None, help="folder for the result files")
     views = run.add_mutually_exclusive_group()
@@ -83,16 +103,19 @@ def _build_parser() -> argparse.ArgumentParser:
     _robot_options(run)
 
     mapping = commands.add_parser("map", help="drive a world and build its ROS map (pgm + yaml)")
-    mapping.add_argument("--world", default="default", help="shipped world name or MJCF file")
+    mapping.add_argument("--config", default=None,
+                         help="YAML run configuration; its mapping section tunes the map (options below override it)")
+    mapping.add_argument("--world", default=None, help="shipped world name or MJCF file (default: default)")
     mapping.add_argument("--start", type=_pose, default=None, metavar="X,Y,YAW", help="true start pose")
+    mapping._negative_number_matcher = _NEGATIVE_VALUE  # --start -1,2,0 (see _NEGATIVE_VALUE)
     map_drivers = mapping.add_mutually_exclusive_group()
-    map_drivers.add_argument("--trajectory", default="explore", help="explore | square | figure8 | waypoint file")
-    map_drivers.add_argument("--teleop", action="store_true", help="drive with the keyboard")
-    mapping.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
-    mapping.add_argument("--resolution", type=float, default=0.02, help="cell size in m (default 0.02)")
-    mapping.add_argument("--poses", choices=("slam", "truth"), default="slam",
+    map_drivers.add_argument("--trajectory", default=None, help="explore (default) | square | figure8 | waypoint file")
+    map_drivers.add_argument("--teleop", action="store_const", const=True, default=None, help="drive with the keyboard")
+    mapping.add_argument("--duration", type=float, default=None, help="simulated seconds (default 120)")
+    mapping.add_argument("--resolution", type=float, default=None, help="cell size in m (default 0.02)")
+    mapping.add_argument("--poses", choices=("slam", "truth"), default=None,
                          help="scan-matching front end (default) or the true poses (a reference map)")
-    mapping.add_argument("--seed", type=int, default=0)
+    mapping.add_argument("--seed", type=int, default=None)
     mapping.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.pgm/.yaml/.tum/.json")
     mapping.add_argument("--no-progress", action="store_true")
 
@@ -122,26 +145,36 @@ def _cmd_urdf(args) -> int:
     return 0
 
 
-def _run_config(args):
+RUN_OPTIONS = ("world", "robot", "map", "trajectory", "teleop", "duration", "seed", "start", "localizer",
+               "initial_pose", "save_scans")
+MAP_DEFAULTS = {"trajectory": "explore", "duration": 120.0}  # a map drives its world's exploration
+
+
+def _run_config(args, defaults: dict | None = None):
+    """The configuration file (if any), then the options given; ``defaults`` apply where neither says."""
     from duckiesim import config as configuration
 
     data = configuration.load_yaml(Path(args.config)) if args.config else {}
+    data = {**(defaults or {}), **data}
     base = configuration.from_dict(configuration.RunConfig, data, args.config or "defaults")
     overrides = {}
-    for key in ("world", "robot", "map", "trajectory", "teleop", "duration", "seed", "start", "localizer",
-                "initial_pose", "save_scans"):
-        value = getattr(args, key)
+    for key in RUN_OPTIONS:
+        value = getattr(args, key, None)
         if value is not None:
             overrides[key] = value
-    if args.robot_args:
+    mapping = {key: getattr(args, key) for key in ("resolution", "poses") if getattr(args, key, None) is not None}
+    if mapping:
+        overrides["mapping"] = configuration.from_dict(type(base.mapping), {
+            **configuration.to_dict(base.mapping), **mapping}, "/".join(f"--{key}" for key in mapping))
+    if getattr(args, "robot_args", None):
         overrides["robot_args"] = {**base.robot_args, **dict(args.robot_args)}
-    if args.packages:
+    if getattr(args, "packages", None):
         overrides["packages"] = {**base.packages, **dict(args.packages)}
     return configuration.replace_nested(base, overrides)
 
 
 def _cmd_run(args) -> int:
-    from duckiesim.run import run
+    from duckiesim.runner import run
     from duckiesim.viz import RerunViz
 
     config = _run_config(args)
@@ -181,21 +214,17 @@ def _print_summary(result) -> None:
 
 
 def _cmd_map(args) -> int:
-    from duckiesim.config import RunConfig
-    from duckiesim.mapmaker import MapConfig, build_map
+    from duckiesim.mapmaker import build_map
 
-    if not args.resolution > 0:
-        raise DuckiesimError(f"map: --resolution must be positive, not {args.resolution:g}")
-    config = RunConfig(world=args.world, start=args.start, trajectory=args.trajectory, teleop=args.teleop,
-                       duration=args.duration, seed=args.seed)
+    config = _run_config(args, MAP_DEFAULTS)
     driver = None
-    if args.teleop:
+    if config.teleop:
         from duckiesim.teleop import KeyboardTeleop
 
         driver = KeyboardTeleop()
     try:
-        figures = build_map(config, MapConfig(resolution=args.resolution, poses=args.poses), Path(args.out),
-                            progress=not (args.no_progress or args.teleop), driver=driver)
+        figures = build_map(config, Path(args.out), progress=not (args.no_progress or config.teleop), driver=driver,
+                            realtime=config.teleop)
     finally:
         if driver is not None:
             driver.close()

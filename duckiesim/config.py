@@ -16,9 +16,6 @@ import yaml
 
 from duckiesim.errors import ConfigError
 
-LOCALIZERS = ("none", "ekf-icp", "ekf-icp-seed")
-
-
 @dataclass(frozen=True)
 class EncoderConfig:
     noise_stddev_per_rad: float = 0.0  # wheel-angle noise, rad per sqrt(rad) turned
@@ -65,7 +62,8 @@ class Kidnap:
     to: tuple[float, float, float] | None = None  # None: a random point of the path, 2 m away or more
 
 
-from duckiesim.localizer_config import LocalizerConfig  # noqa: E402  (after the simulation config)
+from duckiesim.localization.settings import AmclConfig, LocalizerConfig  # noqa: E402
+from duckiesim.mapping import MappingConfig  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -82,18 +80,23 @@ class RunConfig:
     start: tuple[float, float, float] | None = None
     random_start: bool = False  # start at a random point of the route (map-frame routes only)
     initial_pose: tuple[float, float, float] | str | None = None  # "unknown": no prior at all
-    localizer: str = "ekf-icp"
+    localizer: str = "ekf-icp"  # a registered name or module:Class (duckiesim/localization/registry.py)
     save_scans: bool = False
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
-    localization: LocalizerConfig = field(default_factory=LocalizerConfig)
+    localization: LocalizerConfig = field(default_factory=LocalizerConfig)  # ekf-icp and ekf-icp-original
+    amcl: AmclConfig = field(default_factory=AmclConfig)
+    # settings of a third-party localizer: checked against its ``Config`` dataclass if it has one
+    localizer_options: dict[str, typing.Any] = field(default_factory=dict)
+    mapping: MappingConfig = field(default_factory=MappingConfig)  # duckiesim map
     world_changes: WorldChanges = field(default_factory=WorldChanges)
     kidnap: Kidnap | None = None
 
     def __post_init__(self):
         if self.duration <= 0:
             raise ConfigError(f"duration must be positive, not {self.duration:g}")
-        if self.localizer not in LOCALIZERS:
-            raise ConfigError(f"localizer must be one of {', '.join(LOCALIZERS)}, not {self.localizer!r}")
+        from duckiesim.localization import registry
+
+        object.__setattr__(self, "localizer", registry.check(self.localizer))  # an alias: its name
         if isinstance(self.initial_pose, str) and self.initial_pose != "unknown":
             raise ConfigError(f"initial_pose must be X,Y,YAW or 'unknown', not {self.initial_pose!r}")
         if self.random_start and self.start is not None:
@@ -130,6 +133,8 @@ def _convert(value, annotation, where: str):
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        if args and args[1] is typing.Any:  # checked later by whoever reads it
+            return {str(k): v for k, v in value.items()}
         return {str(k): str(v) for k, v in value.items()}
     if annotation is bool:
         if not isinstance(value, bool):
@@ -205,3 +210,10 @@ def replace_nested(config, overrides: dict):
         else:
             changes[key] = value
     return dataclasses.replace(config, **changes)
+
+
+def load_run_config(path=None, **overrides) -> RunConfig:
+    """A run configuration from a YAML file (None: the defaults), with keyword overrides."""
+    data = load_yaml(Path(path)) if path is not None else {}
+    base = from_dict(RunConfig, data, str(path) if path is not None else "defaults")
+    return replace_nested(base, overrides) if overrides else base

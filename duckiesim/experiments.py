@@ -150,7 +150,7 @@ def run_scenario(scenario: Scenario, out: Path, progress: bool = True) -> tuple[
     """Run every (variant, seed); returns (summary, interrupted). Finished runs are whole on disk."""
     from tqdm import tqdm
 
-    from duckiesim.run import run
+    from duckiesim.runner import run
 
     folder = out / scenario.name
     rows, interrupted = [], False

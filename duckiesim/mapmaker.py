@@ -8,18 +8,20 @@ PREFIX.json (map quality and the front end's drift against the true path).
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from duckiesim import config as configuration
 from duckiesim import outputs, se2, tum
 from duckiesim.config import RunConfig
+from duckiesim.errors import ConfigError
 from duckiesim.maps import OccupancyGrid, grid_to_points, save_map, signed_distance
-from duckiesim.mapping import OccupancyMapper, map_quality
-from duckiesim.run import prepare
+from duckiesim.mapping import MappingConfig, OccupancyMapper, map_quality
+from duckiesim.runner import execute, prepare
 from duckiesim.scan import scan_to_points, shadow_filter
 from duckiesim.slam import ScanMatchingFrontEnd
 from duckiesim.world import obstacle_shapes
@@ -28,16 +30,6 @@ from duckiesim.world import obstacle_shapes
 # not grazing), placed with the true pose, lands this close to it. The figure with grazing returns
 # counted as seen too is reported beside it.
 SEEN_TOLERANCE_M = 0.03
-
-
-@dataclass(frozen=True)
-class MapConfig:
-    resolution: float = 0.02
-    poses: str = "slam"  # "slam" | "truth"
-    scan_stride: int = 4  # use every this many scans (10 Hz at the default 40 Hz laser)
-    max_mapping_range: float = 12.0  # like gmapping's maxUrange: farther returns only clear
-    shadow_min_angle_deg: float = 10.0  # grazing returns are left out of the grid
-    beam_stride: int = 1  # the front end registers every this many beams (halving lost 0.5 deg of yaw)
 
 
 def _crop(grid: OccupancyGrid, margin_cells: int = 10) -> OccupancyGrid:
@@ -50,60 +42,64 @@ def _crop(grid: OccupancyGrid, margin_cells: int = 10) -> OccupancyGrid:
                          origin=(x0 + c0 * grid.resolution, y0 + r0 * grid.resolution, yaw))
 
 
-def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None, progress: bool = True,
-              driver=None) -> dict:
-    from tqdm import tqdm
+class _MapBuilder:
+    """Consumes the run loop's scans: estimates the pose (front end or truth) of every
+    ``scan_stride``-th scan and puts it in the grid."""
 
+    def __init__(self, setup, config: MappingConfig):
+        robot, start = setup.robot, setup.world.spawn_map_T_base
+        self.config, self.laser, self.base_T_laser = config, robot.laser, robot.base_T_laser
+        reach = self.laser.range_max
+        self.mapper = OccupancyMapper(config.resolution, (start[0] - reach, start[1] - reach,
+                                                          start[0] + reach, start[1] + reach),
+                                      clearing_range=config.max_mapping_range)
+        self.front_end = ScanMatchingFrontEnd(robot.base_T_laser, start, config.front_end)
+        self.stamps, self.estimated, self.truth, self.hits, self.grazing_hits = [], [], [], [], []
+        self.grid_seconds = self.front_end_seconds = 0.0
+
+    def __call__(self, index: int, frame, estimate) -> None:
+        config, laser = self.config, self.laser
+        if index % config.scan_stride:
+            return
+        beams = slice(None, None, config.beam_stride)
+        began = time.perf_counter()
+        if config.poses == "slam":
+            map_T_base = self.front_end.step(frame.odom_T_base, scan_to_points(frame.ranges[beams], laser.angles[beams]))
+        else:
+            map_T_base = frame.map_T_base
+        middle = time.perf_counter()
+        # Grazing returns from far away smear walls: beyond the mapping range, clear only.
+        within = np.where(frame.ranges > config.max_mapping_range, np.inf, frame.ranges)
+        mapped = shadow_filter(within, laser.angles, config.shadow_min_angle_deg)
+        self.mapper.integrate(se2.compose(map_T_base, self.base_T_laser), mapped, laser.angles,
+                              laser.range_max, laser.range_min)
+        self.grid_seconds += time.perf_counter() - middle
+        self.front_end_seconds += middle - began
+        # appended last and together: an interrupt leaves the lists the same length
+        hits = se2.transform_points(frame.map_T_laser, scan_to_points(mapped, laser.angles))
+        grazing_hits = se2.transform_points(frame.map_T_laser, scan_to_points(within, laser.angles))
+        self.stamps.append(frame.stamp)
+        self.estimated.append(map_T_base)
+        self.truth.append(frame.map_T_base)
+        self.hits.append(hits)
+        self.grazing_hits.append(grazing_hits)
+
+
+def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True, driver=None,
+              realtime: bool = False) -> dict:
+    """Drive ``run_config``'s world (its ``mapping`` section says how to map) through the run loop,
+    build the grid and measure it; writes PREFIX.pgm/.yaml/.tum/.json/.config.yaml."""
+    map_config = run_config.mapping
+    run_config = dataclasses.replace(run_config, localizer="none")
     setup = prepare(run_config, driver)
-    simulation, robot, driver = setup.simulation, setup.robot, setup.driver
-    laser = robot.laser
-    start = setup.world.spawn_map_T_base
-    reach = laser.range_max
-    mapper = OccupancyMapper(map_config.resolution, (start[0] - reach, start[1] - reach,
-                                                     start[0] + reach, start[1] + reach),
-                             clearing_range=map_config.max_mapping_range)
-    front_end = ScanMatchingFrontEnd(robot.base_T_laser, start)
-    beams = slice(None, None, map_config.beam_stride)
-    stamps, estimated, truth, hits, grazing_hits = [], [], [], [], []
-    grid_seconds = front_end_seconds = 0.0
-    wall_start = time.perf_counter()
-    total = int(round(run_config.duration / laser.period))
-    pose = simulation.map_T_base()
-    interrupted = False
-    with tqdm(total=total, unit="scan", delay=1.0, disable=not progress, leave=False, desc="map") as bar:
-        try:
-            for index in range(total):
-                v, w = driver.command(simulation.time, pose)
-                simulation.set_cmd_vel(v, w)
-                frame = simulation.advance_to_next_scan()
-                pose = frame.map_T_base
-                bar.update()
-                if index % map_config.scan_stride == 0:
-                    began = time.perf_counter()
-                    if map_config.poses == "slam":
-                        map_T_base = front_end.step(frame.odom_T_base,
-                                                    scan_to_points(frame.ranges[beams], laser.angles[beams]))
-                    else:
-                        map_T_base = frame.map_T_base
-                    middle = time.perf_counter()
-                    # Grazing returns from far away smear walls: beyond the mapping range, clear only.
-                    mapped = np.where(frame.ranges > map_config.max_mapping_range, np.inf, frame.ranges)
-                    mapped = shadow_filter(mapped, laser.angles, map_config.shadow_min_angle_deg)
-                    mapper.integrate(se2.compose(map_T_base, robot.base_T_laser), mapped, laser.angles,
-                                     laser.range_max, laser.range_min)
-                    grid_seconds += time.perf_counter() - middle
-                    front_end_seconds += middle - began
-                    stamps.append(frame.stamp)
-                    estimated.append(map_T_base)
-                    truth.append(frame.map_T_base)
-                    hits.append(se2.transform_points(frame.map_T_laser, scan_to_points(mapped, laser.angles)))
-                    within = np.where(frame.ranges > map_config.max_mapping_range, np.inf, frame.ranges)
-                    grazing_hits.append(se2.transform_points(frame.map_T_laser, scan_to_points(within, laser.angles)))
-                if driver.finished and not getattr(driver, "keep_running", False):
-                    break
-        except KeyboardInterrupt:
-            interrupted = True
-    wall = time.perf_counter() - wall_start
+    builder = _MapBuilder(setup, map_config)
+    log, interrupted, wall = execute(setup, progress=progress, realtime=realtime, on_step=builder)
+    if not builder.stamps:
+        raise ConfigError(f"map: the run ended before the first scan it would use "
+                          f"(duration {run_config.duration:g} s)")
+    laser, mapper, front_end = setup.robot.laser, builder.mapper, builder.front_end
+    stamps, hits, grazing_hits = builder.stamps, builder.hits, builder.grazing_hits
+    grid_seconds, front_end_seconds = builder.grid_seconds, builder.front_end_seconds
     grid = _crop(mapper.to_grid())
     polygons, circles = obstacle_shapes(setup.world.obstacles)
     from duckiesim.maps import sample_surface_points
@@ -115,11 +111,11 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
     quality["surface_covered_incl_grazing"] = map_quality(grid, surface, surface[np.isfinite(grazing_distance)])[
         "surface_covered"]
     # How far the points a localizer matches against lie from the true surfaces: the localizer
-    # takes this as the map's surface error (see localizer.make_localizer).
+    # takes this as the map's surface error (see map_source.py).
     matched = grid_to_points(grid, surface_offset_m=laser.noise_stddev)
     offsets = signed_distance(matched, polygons, circles)
     offsets = offsets[np.abs(offsets) < 5 * map_config.resolution]
-    estimated, truth = np.array(estimated), np.array(truth)
+    estimated, truth = np.array(builder.estimated), np.array(builder.truth)
     errors = np.hypot(*(estimated[:, :2] - truth[:, :2]).T)
     figures = {
         "world": setup.world.name, "poses": map_config.poses, "resolution": map_config.resolution,
@@ -142,4 +138,5 @@ def build_map(run_config: RunConfig, map_config: MapConfig, prefix: Path | None,
         save_map(grid, prefix)
         tum.write_tum(prefix.with_name(prefix.name + ".tum"), np.array(stamps), estimated)
         outputs.write_json(prefix.with_name(prefix.name + ".json"), figures)
+        outputs.write_yaml(prefix.with_name(prefix.name + ".config.yaml"), configuration.to_dict(run_config))
     return figures

@@ -5,11 +5,60 @@ quality against the true geometry.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from duckiesim.errors import ConfigError
 from duckiesim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+
+
+@dataclass(frozen=True)
+class FrontEndConfig:
+    """The scan-matching front end of ``duckiesim map`` (duckiesim/slam.py)."""
+
+    voxel_size_m: float = 0.05
+    max_points_per_voxel: int = 4
+    max_correspondence_m: float = 0.25
+    kernel_m2: float = 0.002
+    max_iterations: int = 30  # from the odometry's guess it converges in a few
+    convergence: float = 1e-4
+    min_points: int = 30
+    scan_voxel_m: float = 0.02  # registration uses one point per voxel of this size (dense near)
+    keyframe_distance_m: float = 0.1  # add a scan to the map after this much motion ...
+    keyframe_angle_rad: float = 0.1  # ... or this much rotation
+    min_relative_information: float = 0.05  # a direction with less (vs the best) keeps odometry
+    normal_beams: int = 8  # normals from the returns this many beams either side (noise: 1 cm)
+    normal_baseline_m: tuple[float, float] = (0.08, 0.5)  # ... if this far apart: one surface
+
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """``duckiesim map``: the grid, which scans and returns it takes, and the front end."""
+
+    resolution: float = 0.02  # m: at 0.05 a wall's sub-cell offset (14 mm rms) dominates every other error
+    poses: str = "slam"  # "slam" (the front end) | "truth" (a reference map)
+    scan_stride: int = 4  # use every this many scans (10 Hz at the default 40 Hz laser)
+    max_mapping_range: float = 12.0  # like gmapping's maxUrange: farther returns only clear
+    shadow_min_angle_deg: float = 10.0  # grazing returns are left out of the grid
+    beam_stride: int = 1  # the front end registers every this many beams (halving lost 0.5 deg of yaw)
+    front_end: FrontEndConfig = field(default_factory=FrontEndConfig)
+
+    def __post_init__(self):
+        if self.poses not in ("slam", "truth"):
+            raise ConfigError(f"mapping.poses must be slam or truth, not {self.poses!r}")
+        for name in ("resolution", "max_mapping_range"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"mapping.{name} must be a positive number, not {value!r}")
+        if not (math.isfinite(self.shadow_min_angle_deg) and 0 <= self.shadow_min_angle_deg < 90):
+            raise ConfigError(f"mapping.shadow_min_angle_deg must be in [0, 90), not {self.shadow_min_angle_deg!r}")
+        for name in ("scan_stride", "beam_stride"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"mapping.{name} must be >= 1")
+
 
 
 def _logit(p: float) -> float:

@@ -53,7 +53,8 @@ def trajectory_metrics(stamps, true_poses, est_poses, covariances=None, correcte
     """Summary metrics (plain floats, ready for metrics.json).
 
     ate_* are on position (m), yaw_* in degrees; nees_* are None without covariances;
-    corrections_applied counts the steps flagged in ``corrected``.
+    corrected_steps counts the steps flagged in ``corrected`` (a scan correction or a relocalization
+    changed the estimate); a localizer's own counters say how many corrections it applied.
     """
     stamps = np.asarray(stamps, dtype=float)
     errors = trajectory_errors(true_poses, est_poses, covariances)
@@ -78,7 +79,7 @@ def trajectory_metrics(stamps, true_poses, est_poses, covariances=None, correcte
         corrected = np.asarray(corrected, dtype=bool)
         if corrected.shape != position.shape:
             raise ValueError(f"corrected must be ({len(position)},), got {corrected.shape}")
-        metrics["corrections_applied"] = int(np.count_nonzero(corrected))
+        metrics["corrected_steps"] = int(np.count_nonzero(corrected))
     return metrics
 
 

@@ -5,30 +5,12 @@ simulator's true pose (only the start pose it is told, which fixes where the map
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
 
 from duckiesim import se2
-
-
-@dataclass(frozen=True)
-class FrontEndConfig:
-    voxel_size_m: float = 0.05
-    max_points_per_voxel: int = 4
-    max_correspondence_m: float = 0.25
-    kernel_m2: float = 0.002
-    max_iterations: int = 30  # from the odometry's guess it converges in a few
-    convergence: float = 1e-4
-    min_points: int = 30
-    scan_voxel_m: float = 0.02  # registration uses one point per voxel of this size (dense near)
-    keyframe_distance_m: float = 0.1  # add a scan to the map after this much motion ...
-    keyframe_angle_rad: float = 0.1  # ... or this much rotation
-    min_relative_information: float = 0.05  # a direction with less (vs the best) keeps odometry
-    normal_beams: int = 8  # normals from the returns this many beams either side (noise: 1 cm)
-    normal_baseline_m: tuple[float, float] = (0.08, 0.5)  # ... if this far apart: one surface
+from duckiesim.mapping import FrontEndConfig
 
 
 def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Keyboard driving in the terminal, in the manner of ROS's ``teleop_twist_keyboard``.
 
-``KeyboardTeleop`` is a driver for ``duckiesim.run``: the run calls ``command(t, map_T_base)``
+``KeyboardTeleop`` is a driver for ``duckiesim.runner.run``: the run calls ``command(t, map_T_base)``
 once per laser scan (40 Hz of wall time with ``--teleop``, which runs in real time). Each call reads
 every pending key without blocking (``select`` with a zero timeout, no threads), updates the
 motion and redraws the help screen and a status line in place.

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -23,10 +23,32 @@ NAMED = ("square", "figure8", "explore")
 
 
 class Driver(Protocol):
-    finished: bool
+    """What the run loop uses of a driver, all of it."""
+
+    @property
+    def finished(self) -> bool:
+        """No more commands: the run ends (unless keep_running)."""
+
+    @property
+    def keep_running(self) -> bool:
+        """Go on past ``finished``'s route end, until the user quits (teleop)."""
 
     def command(self, t: float, map_T_base: np.ndarray) -> tuple[float, float]:
-        ...
+        """cmd_vel (v m/s, w rad/s) for simulated time t at the true pose map_T_base."""
+
+    def close(self) -> None:
+        """Give back what it holds (a terminal)."""
+
+
+@runtime_checkable
+class RouteDriver(Driver, Protocol):
+    """A driver along a known path: random starts and random kidnaps pick points of it."""
+
+    def pose_at(self, index: int) -> np.ndarray: ...
+
+    def random_index(self, rng: np.random.Generator, away_from=None, min_distance: float = 0.0) -> int: ...
+
+    def resume_at(self, index: int) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -91,6 +113,8 @@ def square_points(side: float = 2.0) -> np.ndarray:
 class PurePursuit:
     """Follows a polyline at constant speed; turns in place when the target is behind it."""
 
+    keep_running = False
+
     def __init__(self, path_map: np.ndarray, route: Route):
         self.path = _densify(np.asarray(path_map, dtype=float))
         self.route = route
@@ -119,6 +143,9 @@ class PurePursuit:
         """Carry on from point ``index`` (after the robot was put there)."""
         self._index = int(index)
         self.finished = False
+
+    def close(self) -> None:
+        pass
 
     def command(self, t: float, map_T_base: np.ndarray) -> tuple[float, float]:
         if self.finished:

@@ -5,7 +5,7 @@ import pytest
 
 from duckiesim.config import RunConfig
 from duckiesim.metrics import relative_drift
-from duckiesim.run import execute, prepare
+from duckiesim.runner import execute, prepare
 from duckiesim.sim import Simulation
 from duckiesim.world import build_world
 

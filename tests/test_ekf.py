@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from duckiesim import ekf, se2
+from duckiesim import se2
+from duckiesim.localization import ekf
 from duckiesim.errors import ConfigError, DuckiesimError
 
 NO_NOISE = ekf.MotionNoise(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -68,7 +68,7 @@ def test_a_scenario_writes_every_run_and_a_summary(tmp_path):
 
 
 def test_ctrl_c_keeps_finished_runs_whole_and_exits_nonzero(tmp_path, capsys, monkeypatch):
-    import duckiesim.run as run_module
+    import duckiesim.runner as run_module
 
     path = tmp_path / "tiny.yaml"
     path.write_text(TINY)

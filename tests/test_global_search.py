@@ -7,10 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from duckiesim.errors import ConfigError
 from scipy import ndimage
 
 from duckiesim import se2
-from duckiesim.global_search import GlobalSearch, GlobalSearchConfig, Hypothesis, ambiguous
+from duckiesim.localization.global_search import GlobalSearch, GlobalSearchConfig, Hypothesis, ambiguous
 from duckiesim.maps import OccupancyGrid, load_map, raycast_grid
 
 MAPS = Path(__file__).resolve().parents[1] / "maps"
@@ -164,9 +166,9 @@ def test_degenerate_inputs():
     assert search.search(np.zeros((0, 2))) == []
     assert search.search(np.array([[1.0, 0.0], [np.nan, 1.0]])) == []
     assert search.search(np.array([[50.0, 0.0], [50.0, 1.0], [50.0, 2.0], [51.0, 0.0]])) == []
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         GlobalSearch(OccupancyGrid(np.zeros((20, 20), dtype=np.int8), 0.05))
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         GlobalSearchConfig(yaw_step_deg=0.0)
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from duckiesim.config import RunConfig
 from duckiesim.metrics import trajectory_errors
-from duckiesim.run import execute, prepare
+from duckiesim.runner import execute, prepare
 
 
 def _run(**overrides):

@@ -34,7 +34,7 @@ def test_trajectory_metrics_hand_computed():
     first = YAW_WRAP**2 / 0.01
     assert result["nees_mean"] == pytest.approx((first + 14.0 + 4.25) / 3, abs=1e-9)
     assert result["nees_frac_below_chi2_99"] == pytest.approx(2 / 3)
-    assert result["corrections_applied"] == 2
+    assert result["corrected_steps"] == 2
     assert result["num_poses"] == 3 and result["duration_s"] == pytest.approx(0.2)
 
 

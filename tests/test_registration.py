@@ -14,7 +14,7 @@ import pytest
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
-from duckiesim.registration import RegistrationConfig, get_registration
+from duckiesim.localization.registration import RegistrationConfig, get_registration
 
 BEAM_ANGLES = np.linspace(-np.pi / 2, np.pi / 2, 720)
 RANGE_MIN_M, RANGE_MAX_M, RANGE_NOISE_M = 0.1, 30.0, 0.01
@@ -171,10 +171,15 @@ MAP_KINDS = {  # name: (map_resolution_m in the config, sample spacing, perpendi
 }
 
 
+# Synthetic maps here have independent per-point error and no tilted-corridor leak: the
+# per-point model and the plain eigenvalue threshold (the run's defaults are for laser-built grids)
+SYNTHETIC_MAP = {"map_error_correlation_m": 0.0, "min_relative_information": 1e-5}
+
+
 def map_config(kind, **overrides) -> RegistrationConfig:
     resolution, _, jitter = MAP_KINDS[kind]
     return RegistrationConfig(map_resolution_m=resolution, map_surface_stddev_m=jitter,
-                              range_noise_stddev_m=RANGE_NOISE_M, **overrides)
+                              range_noise_stddev_m=RANGE_NOISE_M, **{**SYNTHETIC_MAP, **overrides})
 
 
 def build(world, kind, rng, **overrides):
@@ -243,8 +248,10 @@ def test_map_error_shared_within_cells(room):
     """A map whose error is shared by all samples in 0.2 m cells: with the matching correlation
     length the covariance is consistent; treating the samples as independent is overconfident."""
     rng = np.random.default_rng(12)
-    consistent = RegistrationConfig(map_resolution_m=0.02, map_surface_stddev_m=0.01, map_error_correlation_m=0.2)
-    naive = RegistrationConfig(map_resolution_m=0.02, map_surface_stddev_m=0.01)
+    consistent = RegistrationConfig(map_resolution_m=0.02, map_surface_stddev_m=0.01, range_noise_stddev_m=0.01,
+                                    **{**SYNTHETIC_MAP, "map_error_correlation_m": 0.2})
+    naive = RegistrationConfig(map_resolution_m=0.02, map_surface_stddev_m=0.01, range_noise_stddev_m=0.01,
+                               **SYNTHETIC_MAP)
     nees = {"consistent": [], "naive": []}
     for trial, truth in enumerate(free_poses(room, rng, 200)):
         if trial % 4 == 0:
@@ -391,10 +398,22 @@ def test_config_rejects_bad_values(overrides):
 
 
 def test_map_must_be_planar_points():
+    resolved = RegistrationConfig().resolved(0.01, 0.02)
     with pytest.raises(ConfigError):
-        get_registration(RegistrationConfig(), np.zeros((100, 3)))
+        get_registration(resolved, np.zeros((100, 3)))
     with pytest.raises(ConfigError):
-        get_registration(RegistrationConfig(), np.zeros((3, 2)))
+        get_registration(resolved, np.zeros((3, 2)))
+
+
+def test_sensor_and_map_fields_come_from_the_run():
+    """Left None, the laser's noise and the map's cell are filled in; given, they stay; unfilled,
+    the registration refuses to start rather than guess."""
+    resolved = RegistrationConfig().resolved(0.03, 0.05, 0.004)
+    assert (resolved.range_noise_stddev_m, resolved.map_resolution_m, resolved.map_surface_stddev_m) == (0.03, 0.05, 0.004)
+    given = RegistrationConfig(range_noise_stddev_m=0.02, map_surface_stddev_m=0.001).resolved(0.03, 0.05, 0.004)
+    assert (given.range_noise_stddev_m, given.map_surface_stddev_m) == (0.02, 0.001)
+    with pytest.raises(ConfigError, match="range_noise_stddev_m"):
+        get_registration(RegistrationConfig(), np.random.default_rng(0).uniform(size=(100, 2)))
 
 
 def test_default_map_surface_error_follows_the_resolution():

@@ -4,23 +4,28 @@ guess; its result is unbiased and its covariance honest (NEES of a 3-DoF Gaussia
 import numpy as np
 from duckiesim import se2
 from duckiesim.config import RunConfig
-from duckiesim.localizer import make_localizer
+from duckiesim.runner import prepare
 from duckiesim.scan import scan_to_points
 from duckiesim.sim import Simulation
 from duckiesim.world import build_world
 
 
 def test_registration_bias_and_nees_on_the_default_map(mybot):
+    localizer = prepare(RunConfig(localizer="ekf-icp")).localizer
     world = build_world(mybot, "default")
-    localizer = make_localizer(RunConfig(localizer="ekf-icp"), mybot, world)
     simulation = Simulation(world, mybot, np.random.default_rng(11))
     rng = np.random.default_rng(5)
     guess_cov = np.diag([0.02 ** 2, 0.02 ** 2, np.radians(1.0) ** 2])
     errors, nees = [], []
-    while len(errors) < 200:
+    wanted, max_draws = 200, 2000  # about 4 draws in 5 are kept (about 250 draws): far from the bound
+    skipped = {"too close to an obstacle": 0, "registration failed": 0, "unconstrained": 0}
+    for _ in range(max_draws):
+        if len(errors) == wanted:
+            break
         x, y = rng.uniform([-4.3, -3.3], [4.3, 3.3])
         pose = np.array([x, y, rng.uniform(-np.pi, np.pi)])
         if _too_close(world, pose):
+            skipped["too close to an obstacle"] += 1
             continue
         simulation.teleport(pose)
         map_T_laser = se2.compose(pose, mybot.base_T_laser)
@@ -28,11 +33,14 @@ def test_registration_bias_and_nees_on_the_default_map(mybot):
         guess = map_T_laser + rng.multivariate_normal(np.zeros(3), guess_cov)
         result = localizer.registration.register(scan_to_points(ranges, mybot.laser.angles), guess, guess_cov)
         if not result.success or result.num_unconstrained:
+            skipped["registration failed" if not result.success else "unconstrained"] += 1
             continue
         error = result.map_T_laser - map_T_laser
         error[2] = se2.wrap_angle(error[2])
         errors.append(error)
         nees.append(error @ np.linalg.solve(result.covariance, error))
+    assert len(errors) == wanted, (f"only {len(errors)} of {wanted} registrations usable in {max_draws} "
+                                   f"random poses; skipped: {skipped}")
     errors = np.array(errors)
     bias = errors.mean(axis=0)
     assert np.all(np.abs(bias[:2]) <= 0.003), bias

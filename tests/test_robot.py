@@ -28,10 +28,10 @@ def test_mybot_matches_the_seed(mybot):
     assert mybot.max_wheel_torque == 20.0
 
 
-def test_plugin_numbers_that_disagree_with_the_geometry_are_reported(mybot):
-    joined = " ".join(mybot.notices)
-    assert "wheelSeparation 0.4" in joined and "gives 0.3" in joined
-    assert "wheelDiameter 0.1" in joined and "gives 0.2" in joined
+def test_the_shipped_robot_is_self_consistent(mybot):
+    """Its plugin numbers agree with its geometry: no notice on every run (a user's robot that
+    disagrees still gets one, see test_cli_values.py)."""
+    assert mybot.notices == ()
 
 
 def test_xacro_arguments_reach_the_laser_spec():

@@ -7,7 +7,7 @@ import pytest
 from duckiesim import resources
 from duckiesim.config import RunConfig
 from duckiesim.maps import load_map
-from duckiesim.mapmaker import MapConfig, build_map
+from duckiesim.mapmaker import build_map
 
 
 @pytest.mark.parametrize("world", ["default", "corridor", "office"])
@@ -21,7 +21,7 @@ def test_shipped_map_quality(world):
 
 
 def test_rebuilt_default_map_is_the_shipped_one(tmp_path):
-    figures = build_map(RunConfig(world="default", trajectory="explore", duration=120.0), MapConfig(),
+    figures = build_map(RunConfig(world="default", trajectory="explore", duration=120.0),
                         tmp_path / "default", progress=False)
     assert load_map(tmp_path / "default.yaml") == load_map(resources.maps_dir() / "default.yaml")
     assert figures["occupied_on_surface"] >= 0.95 and figures["surface_covered"] >= 0.90

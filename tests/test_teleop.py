@@ -10,6 +10,7 @@ import select
 import shlex
 import shutil
 import subprocess
+import sys
 import termios
 import time
 from pathlib import Path
@@ -194,7 +195,7 @@ def test_not_a_tty_is_a_user_error():
 def test_a_run_ends_cleanly_on_q(terminal):
     """run.execute's contract: keep_running while driving, the loop stops once finished."""
     from duckiesim.config import RunConfig
-    from duckiesim.run import execute, prepare
+    from duckiesim.runner import execute, prepare
 
     master, slave = terminal
     driver = KeyboardTeleop(slave, io.StringIO(), key_timeout=None)
@@ -220,6 +221,14 @@ def _pane(tmux, target: str) -> str:
                           capture_output=True, text=True, check=True).stdout
 
 
+def _duckiesim_command() -> str:
+    """The console script installed beside this Python (any venv, or none), else the module."""
+    script = Path(sys.executable).parent / "duckiesim"
+    if script.is_file() and os.access(script, os.X_OK):
+        return shlex.quote(str(script))
+    return f"{shlex.quote(sys.executable)} -m duckiesim.cli"
+
+
 def test_cli_teleop_in_tmux(tmp_path):
     if shutil.which("tmux") is None:
         pytest.skip("tmux is not installed")
@@ -228,7 +237,7 @@ def test_cli_teleop_in_tmux(tmp_path):
     rc_file, before, after = tmp_path / "rc", tmp_path / "stty-before", tmp_path / "stty-after"
     q = shlex.quote
     script = (f"cd {q(str(REPO))} && stty -g > {q(str(before))}; "
-              f".venv/bin/duckiesim run --teleop --duration 30 --out {q(str(out))} --no-progress; "
+              f"{_duckiesim_command()} run --teleop --duration 30 --out {q(str(out))} --no-progress; "
               f"echo $? > {q(str(rc_file))}; stty -g > {q(str(after))}; stty -a; echo TELEOP-TEST-DONE; sleep 60")
     subprocess.run([*tmux, "new-session", "-d", "-s", "teleop", "-x", "100", "-y", "40", script], check=True)
     try:

@@ -92,5 +92,6 @@ def test_a_bad_localization_map_exits_2(tmp_path, capsys):
 
 def test_map_command_rejects_a_bad_resolution(tmp_path, capsys):
     assert main(["map", "--resolution", "0", "--out", str(tmp_path / "m"), "--no-progress"]) == 2
-    assert "--resolution must be positive" in capsys.readouterr().err
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "--resolution: mapping.resolution must be a positive number" in error[0]
     assert not list(tmp_path.iterdir())

@@ -52,6 +52,7 @@ import numpy as np
 from scipy import ndimage
 
 from duckiesim import se2
+from duckiesim.errors import ConfigError
 from duckiesim.maps import OccupancyGrid
 
 
@@ -91,15 +92,15 @@ class GlobalSearchConfig:
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"GlobalSearchConfig.{name} must be > 0, got {value}")
+                raise ConfigError(f"localization.global_search.{name} must be > 0, got {value}")
         for name in ("levels", "coarse_points", "beam_width", "max_frontier", "refine_candidates",
                      "refine_starts", "refine_points", "max_hypotheses"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"GlobalSearchConfig.{name} must be >= 1")
+                raise ConfigError(f"localization.global_search.{name} must be >= 1")
         if self.refine_iterations < 0 or self.min_clearance_m < 0 or self.keep_margin < 0:
-            raise ValueError("refine_iterations, min_clearance_m and keep_margin must be >= 0")
+            raise ConfigError("refine_iterations, min_clearance_m and keep_margin must be >= 0")
         if not self.refine_kernel_m or min(self.refine_kernel_m) <= 0:
-            raise ValueError("refine_kernel_m must be a non-empty tuple of positive scales")
+            raise ConfigError("refine_kernel_m must be a non-empty tuple of positive scales")
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +137,7 @@ class GlobalSearch:
         res = grid.resolution
         occupied = grid.occupied
         if not occupied.any():
-            raise ValueError("global search needs a map with occupied cells")
+            raise ConfigError("global search needs a map with occupied cells")
 
         # Signed distance to the surfaces (m): faces between free and other cells are at 0, and
         # unknown cells count as inside (else the back face of a wall would attract points too).

@@ -21,51 +21,9 @@ from scipy.stats import chi2
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
+from duckiesim.localization.settings import MotionNoise  # noqa: F401  (the motion model's noise)
 
 YAW = 2
-
-
-@dataclass(frozen=True)
-class MotionNoise:
-    """Motion noise in the style of Probabilistic Robotics' odometry model, plus a floor.
-
-    For a motion (rot1, trans, rot2) the independent noise variances are
-        var_rot1  = alpha1 rot1^2 + alpha2 trans^2
-        var_trans = alpha3 trans^2 + alpha4 (rot1^2 + rot2^2)
-        var_rot2  = alpha1 rot2^2 + alpha2 trans^2
-    and the floor adds white noise per second of elapsed time, so the covariance keeps growing
-    (never singular) while the robot stands still.
-    """
-
-    alpha1: float = 0.05  # rad^2 of rotation noise per rad^2 of rotation
-    alpha2: float = 0.01  # rad^2 of rotation noise per m^2 of translation
-    alpha3: float = 0.02  # m^2 of translation noise per m^2 of translation
-    alpha4: float = 0.01  # m^2 of translation noise per rad^2 of rotation
-    floor_position_var_per_s: float = 1e-6  # m^2/s, isotropic in x and y
-    floor_yaw_var_per_s: float = 1e-6  # rad^2/s
-
-    def __post_init__(self):
-        for name, value in vars(self).items():
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"motion noise {name} must be a finite number >= 0, got {value!r}")
-
-    def motion_variances(self, rot1, trans, rot2) -> np.ndarray:
-        """(..., 3) variances of (rot1, trans, rot2) for that motion."""
-        rot1, trans, rot2 = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (rot1, trans, rot2)))
-        return np.stack(
-            [
-                self.alpha1 * rot1**2 + self.alpha2 * trans**2,
-                self.alpha3 * trans**2 + self.alpha4 * (rot1**2 + rot2**2),
-                self.alpha1 * rot2**2 + self.alpha2 * trans**2,
-            ],
-            axis=-1,
-        )
-
-    def floor_covariance(self, dt) -> np.ndarray:
-        """(..., 3, 3) state-space floor noise accumulated over dt seconds."""
-        dt = np.asarray(dt, dtype=float)
-        diag = np.array([self.floor_position_var_per_s, self.floor_position_var_per_s, self.floor_yaw_var_per_s])
-        return dt[..., None, None] * np.diag(diag)
 
 
 # --- motion model ---------------------------------------------------------------------------------

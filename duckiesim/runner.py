@@ -6,6 +6,7 @@ whole at the end (or at an interrupt, for the part that ran).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,10 +18,15 @@ from duckiesim import outputs, se2, tum
 from duckiesim.config import RunConfig
 from duckiesim.drive import EncoderNoise
 from duckiesim.errors import ConfigError
+from duckiesim.events import KidnapEvent, events_from_config
+from duckiesim.localization import registry
+from duckiesim.localization.base import (Drawables, LocalizationMap, Localizer, LocalizerContext, Measurement,
+                                         SensorDescription)
+from duckiesim.map_source import resolve_localization_map
 from duckiesim.metrics import health_metrics, kidnap_metrics, relative_drift, trajectory_metrics
 from duckiesim.robot import RobotDescription, load_robot
 from duckiesim.sim import SimConfig, Simulation
-from duckiesim.trajectories import Driver, make_driver
+from duckiesim.trajectories import Driver, RouteDriver, make_driver
 from duckiesim.viz import NullViz, Viz
 from duckiesim.world import World, build_world
 
@@ -38,6 +44,19 @@ class RunLog:
     covariances: list = field(default_factory=list)
     corrected: list = field(default_factory=list)
     health: list = field(default_factory=list)
+
+    def append(self, frame, estimate, save_scans: bool) -> None:
+        self.stamps.append(frame.stamp)
+        self.map_T_base.append(frame.map_T_base)
+        self.odom_T_base.append(frame.odom_T_base)
+        if save_scans:
+            self.ranges.append(frame.ranges)
+            self.map_T_laser.append(frame.map_T_laser)
+        if estimate is not None:
+            self.estimates.append(estimate.map_T_base)
+            self.covariances.append(estimate.covariance)
+            self.corrected.append(estimate.corrected)
+            self.health.append(estimate.health)
 
 
 @dataclass
@@ -58,7 +77,11 @@ class Setup:
     world: World
     simulation: Simulation
     driver: Driver
-    localizer: object | None
+    sensor: SensorDescription
+    localizer: Localizer | None
+    localizer_name: str
+    localization_map: LocalizationMap | None
+    events: list = field(default_factory=list)
 
     def odometry_in_map(self, log: "RunLog") -> np.ndarray:
         """(N, 3) odometry in the map frame, anchored at the true start like a ROS odom frame
@@ -67,21 +90,46 @@ class Setup:
         return np.array([se2.compose(start, pose) for pose in log.odom_T_base]).reshape(-1, 3)
 
 
-KIDNAP_MIN_DISTANCE_M = 2.0
+def _localizer_name(localizer) -> str:
+    """How metrics.json and config.yaml name a localizer object handed in from Python."""
+    kind = localizer if isinstance(localizer, type) else type(localizer)
+    return getattr(localizer, "name", None) or f"{kind.__module__}:{kind.__qualname__}"
 
 
-def _kidnap_target(kidnap, driver, map_T_base, rng) -> np.ndarray:
-    """Where a kidnapped robot is put: as given, or a random point of its path far from here."""
-    if kidnap.to is not None:
-        return np.array(kidnap.to, dtype=float)
-    if not hasattr(driver, "random_index"):
-        raise ConfigError("a random kidnap needs a scripted trajectory")
-    index = driver.random_index(rng, map_T_base, KIDNAP_MIN_DISTANCE_M)
-    driver.resume_at(index)
-    return driver.pose_at(index)
+def _initial_pose(config: RunConfig, world: World) -> np.ndarray | None:
+    if config.initial_pose == "unknown":
+        return None
+    return world.spawn_map_T_base if config.initial_pose is None else np.array(config.initial_pose, dtype=float)
 
 
-def prepare(config: RunConfig, driver: Driver | None = None) -> Setup:
+def _settings_for(config: RunConfig, factory):
+    """The settings a localizer gets: the run's, with localizer_options typed by the factory's
+    ``Config`` dataclass when it declares one (unknown keys are errors there too)."""
+    options_type = getattr(factory, "Config", None)
+    if options_type is None or not dataclasses.is_dataclass(options_type):
+        return config
+    options = configuration.from_dict(options_type, config.localizer_options, "localizer_options")
+    return dataclasses.replace(config, localizer_options=options)
+
+
+def build_localizer(config: RunConfig, robot: RobotDescription, world: World, sensor: SensorDescription,
+                    rng: np.random.Generator, localizer=None):
+    """(localizer, name, map) for a run: ``localizer`` as given (an object with ``step``, or a
+    factory taking a LocalizerContext), else the one ``config.localizer`` names."""
+    if localizer is None and config.localizer == registry.NONE:
+        return None, registry.NONE, None
+    if localizer is not None and hasattr(localizer, "step") and not isinstance(localizer, type):
+        return localizer, _localizer_name(localizer), None
+    factory = localizer if localizer is not None else registry.factory(config.localizer)
+    name = _localizer_name(factory) if localizer is not None else config.localizer
+    localization_map = resolve_localization_map(config.map, world, robot.laser.noise_stddev)
+    context = LocalizerContext(sensor=sensor, map=localization_map, initial_map_T_base=_initial_pose(config, world),
+                               initial_odom_T_base=np.zeros(3), settings=_settings_for(config, factory),
+                               rng=rng.spawn(1)[0], name=name)
+    return factory(context), name, localization_map
+
+
+def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()})
     start = None if config.start is None else np.array(config.start, dtype=float)
     changes = (config.world_changes.remove, config.world_changes.add)
@@ -105,17 +153,20 @@ def prepare(config: RunConfig, driver: Driver | None = None) -> Setup:
         driver = make_driver(config.trajectory, world.spawn_map_T_base, world.routes, world.source)
         if start_index is not None:
             driver.resume_at(start_index)
-    localizer = None
-    if config.localizer != "none":
-        from duckiesim.localizer import make_localizer
-
-        localizer = make_localizer(config, robot, world)
-    return Setup(config, robot, world, simulation, driver, localizer)
+    events = events_from_config(config)
+    if any(isinstance(event, KidnapEvent) and event.to is None for event in events) \
+            and not isinstance(driver, RouteDriver):
+        raise ConfigError("a random kidnap needs a scripted trajectory")
+    sensor = SensorDescription.from_laser(robot.laser, robot.base_T_laser)
+    built, name, localization_map = build_localizer(config, robot, world, sensor, rng, localizer)
+    return Setup(config, robot, world, simulation, driver, sensor, built, name, localization_map, events)
 
 
 def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtime: bool = False,
             on_step=None) -> tuple[RunLog, bool, float]:
-    """The loop: drive, step to the next scan, localize, log. Returns (log, interrupted, wall s)."""
+    """The loop: fire due events, drive, step to the next scan, localize, log. Returns (log,
+    interrupted, wall s). ``realtime`` paces simulated time to the wall clock (a person driving);
+    ``on_step(index, frame, estimate)`` is called after each scan (mapping builds on it)."""
     from tqdm import tqdm
 
     viz = viz or NullViz()
@@ -123,36 +174,32 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
     log = RunLog()
     period = setup.robot.laser.period
     total_scans = int(round(config.duration / period))
-    viz.log_world(setup.world, setup.robot, localizer)
+    viz.log_world(setup.world, setup.robot, localizer.drawables() if localizer is not None else Drawables())
+    pending = list(setup.events)
     interrupted = False
     wall_start = time.perf_counter()
     bar = tqdm(total=total_scans, unit="scan", delay=2.0, disable=not progress, leave=False,
                desc=f"run {setup.world.name}")
     try:
-        frame = None
         map_T_base = simulation.map_T_base()
-        kidnap = config.kidnap
+        previous_stamp = simulation.time
         for index in range(total_scans):
-            if kidnap is not None and simulation.time < kidnap.at <= simulation.time + period:
-                simulation.teleport(_kidnap_target(kidnap, driver, map_T_base, simulation.rng))
+            while pending and pending[0].at <= simulation.time + period:
+                pending.pop(0).apply(simulation, driver)
                 map_T_base = simulation.map_T_base()
             v, w = driver.command(simulation.time, map_T_base)
             simulation.set_cmd_vel(v, w)
             frame = simulation.advance_to_next_scan()
+            estimate = None
+            if localizer is not None:
+                estimate = localizer.step(Measurement(stamp=frame.stamp, dt=frame.stamp - previous_stamp,
+                                                      ranges=frame.ranges, sensor=setup.sensor,
+                                                      odom_T_base=frame.odom_T_base, cmd_vel=(v, w)))
+            previous_stamp = frame.stamp
             map_T_base = frame.map_T_base
-            log.stamps.append(frame.stamp)
-            log.map_T_base.append(frame.map_T_base)
-            log.odom_T_base.append(frame.odom_T_base)
-            if config.save_scans:
-                log.ranges.append(frame.ranges)
-                log.map_T_laser.append(frame.map_T_laser)
-            estimate = localizer.step(frame, (v, w), period) if localizer is not None else None
-            if estimate is not None:
-                log.estimates.append(estimate.map_T_base)
-                log.covariances.append(estimate.covariance)
-                log.corrected.append(estimate.corrected)
-                log.health.append(estimate.health)
-            viz.log_step(index, frame, estimate)
+            log.append(frame, estimate, config.save_scans)  # all of a scan or none of it
+            drawables = localizer.drawables() if localizer is not None else Drawables()
+            viz.log_step(index, frame, estimate, drawables)
             if on_step is not None:
                 on_step(index, frame, estimate)
             bar.update()
@@ -160,7 +207,7 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
                 delay = wall_start + frame.stamp - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-            if driver.finished and not getattr(driver, "keep_running", False):
+            if driver.finished and not driver.keep_running:
                 break
     except KeyboardInterrupt:
         interrupted = True
@@ -175,7 +222,7 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
     metrics = {
         "seed": config.seed,
         "world": setup.world.name,
-        "localizer": config.localizer,
+        "localizer": setup.localizer_name,
         "scans": len(log.stamps),
         "sim_seconds": sim_seconds,
         "wall_seconds": wall_seconds,
@@ -215,7 +262,9 @@ def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: b
                           range_min=laser.range_min, range_max=laser.range_max,
                           laser_poses=np.array(log.map_T_laser).reshape(-1, 3))
     outputs.write_json(out / "metrics.json", metrics)
-    outputs.write_yaml(out / "config.yaml", configuration.to_dict(setup.config))
+    resolved = configuration.to_dict(setup.config)
+    resolved["localizer"] = setup.localizer_name  # a localizer handed in from Python, by name
+    outputs.write_yaml(out / "config.yaml", resolved)
     if report and log.stamps:
         from duckiesim.report import write_report
 
@@ -223,8 +272,10 @@ def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: b
 
 
 def run(config: RunConfig, out: Path | None = None, viz: Viz | None = None, progress: bool = True,
-        driver: Driver | None = None, realtime: bool = False) -> RunResult:
-    setup = prepare(config, driver)
+        driver: Driver | None = None, realtime: bool = False, localizer=None) -> RunResult:
+    """One run. ``driver``: drive with this instead of ``config.trajectory``; ``localizer``: localize
+    with this object (or factory of a LocalizerContext) instead of ``config.localizer``."""
+    setup = prepare(config, driver, localizer)
     log, interrupted, wall_seconds = execute(setup, viz, progress, realtime)
     metrics = summarize(setup, log, wall_seconds)
     metrics["interrupted"] = interrupted

@@ -82,10 +82,12 @@ class RegistrationConfig:
     min_incidence_cos: float = 0.1  # drop beams that graze a surface more than this
 
     # --- noise model ---
-    range_noise_stddev_m: float = 0.01  # the laser's range noise (1 sigma)
-    map_resolution_m: float = 0.02  # map point spacing or grid cell size
-    map_surface_stddev_m: float | None = None  # map surface position error; None: resolution/sqrt(12)
-    map_error_correlation_m: float = 0.0  # map error shared within cells of this size (0: per point)
+    range_noise_stddev_m: float | None = None  # the laser's range noise (1 sigma); None: the sensor's
+    map_resolution_m: float | None = None  # map point spacing or grid cell size; None: the map's
+    map_surface_stddev_m: float | None = None  # map surface position error; None: as measured, else resolution/sqrt(12)
+    # The map's surface error is shared by the points of a stretch of wall (its sub-cell offset):
+    # registration NEES 2.7 on the shipped default map with 1 m (0: independent per point)
+    map_error_correlation_m: float = 1.0
 
     # --- judging the result ---
     inlier_gate_m: float = 0.1  # nearest map point at most this far ...
@@ -98,7 +100,10 @@ class RegistrationConfig:
     # --- conditioning / unconstrained directions ---
     yaw_lever_m: float = 1.0  # yaw is compared with translation as arc length at this radius
     max_constrained_stddev_m: float = 0.5  # a direction with a larger stddev is unconstrained
-    min_relative_information: float = 1e-5  # ... as is one with eigenvalue below this x the largest
+    # ... as is one with eigenvalue below this x the largest: on a real grid a corridor's walls look
+    # slightly tilted and leak ~4e-4 along the axis, which 40 updates a second would add up into
+    # false certainty
+    min_relative_information: float = 3e-3
     # ... or with less than this x the information that the map normals' own noise would fake
     # (a corridor on a noisy map: tilted normals seem to constrain the axis a little)
     min_information_over_normal_noise: float = 10.0
@@ -119,9 +124,9 @@ class RegistrationConfig:
             elif field.name == "fine_stage":
                 if value not in FINE_STAGE_MODES:
                     raise ConfigError(f"registration.fine_stage: {value!r} is not one of {FINE_STAGE_MODES}")
-            elif field.name == "map_surface_stddev_m":
+            elif field.name in ("map_surface_stddev_m", "range_noise_stddev_m", "map_resolution_m"):
                 if value is not None and not (np.isfinite(value) and value >= 0):
-                    raise ConfigError(f"registration.map_surface_stddev_m: {value!r} must be >= 0 or None")
+                    raise ConfigError(f"registration.{field.name}: {value!r} must be >= 0 or None")
             elif field.name in ("map_error_correlation_m", "min_relative_information", "refine_convergence_sigmas"):
                 if not (np.isfinite(value) and value >= 0):
                     raise ConfigError(f"registration.{field.name}: {value!r} must be >= 0")
@@ -130,6 +135,18 @@ class RegistrationConfig:
                     raise ConfigError(f"registration.{field.name}: {value!r} must be in [0, 1]")
             elif not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"registration.{field.name}: {value!r} must be > 0")
+
+    def resolved(self, range_noise_stddev_m: float, map_resolution_m: float,
+                 map_surface_stddev_m: float | None = None) -> "RegistrationConfig":
+        """Fill the sensor and map fields left None: the laser's noise, the map's cell and its
+        measured surface error (kept None when unknown: resolution / sqrt(12))."""
+        surface = self.map_surface_stddev_m if self.map_surface_stddev_m is not None else map_surface_stddev_m
+        return dataclasses.replace(
+            self,
+            range_noise_stddev_m=self.range_noise_stddev_m if self.range_noise_stddev_m is not None
+            else max(float(range_noise_stddev_m), 1e-4),
+            map_resolution_m=self.map_resolution_m if self.map_resolution_m is not None else float(map_resolution_m),
+            map_surface_stddev_m=surface)
 
     @property
     def map_surface_stddev(self) -> float:
@@ -190,6 +207,9 @@ class ScanToMapRegistration:
     """Registers scans against one static map. Build with ``get_registration``."""
 
     def __init__(self, config: RegistrationConfig, map_points_xy: np.ndarray):
+        if config.range_noise_stddev_m is None or config.map_resolution_m is None:
+            raise ConfigError("registration: range_noise_stddev_m and map_resolution_m must be set "
+                              "(RegistrationConfig.resolved fills them from the sensor and the map)")
         map_points = np.asarray(map_points_xy, dtype=float)
         if map_points.ndim != 2 or map_points.shape[1] != 2:
             raise ConfigError(f"registration: map points must be (N, 2), got {map_points.shape}")

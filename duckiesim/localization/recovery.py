@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from duckiesim import se2
-from duckiesim.localizer_config import RecoveryConfig
+from duckiesim.localization.settings import RecoveryConfig
 
 
 @dataclass
@@ -36,6 +36,19 @@ class Relocalization:
     covariance_laser: np.ndarray
     information_laser: np.ndarray
     candidates: int
+
+
+def cap_variance(covariance: np.ndarray, max_variance: float) -> np.ndarray:
+    """The covariance with no direction's variance above ``max_variance``: its eigenvalues are
+    clipped, its eigenvectors kept. (Clipping element by element instead can leave a matrix that is
+    singular or indefinite: the cut variances no longer carry the correlations left beside them.)
+    The result is symmetric positive definite: eigenvalues that rounding left at or below zero are
+    raised to a tiny fraction of the cap."""
+    covariance = np.asarray(covariance, dtype=float)
+    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    values = np.clip(values, max_variance * 1e-12, max_variance)
+    capped = (vectors * values) @ vectors.T
+    return 0.5 * (capped + capped.T)
 
 
 class Relocalizer:
@@ -78,7 +91,7 @@ class Relocalizer:
             if result.success and result.inlier_share >= config.min_inlier_share:
                 hypothesis.map_T_base = se2.compose(result.map_T_laser, se2.inverse(self.base_T_laser))
                 hypothesis.evidence += result.inlier_share
-                hypothesis.covariance_laser = np.minimum(result.covariance, config.max_reset_variance) \
+                hypothesis.covariance_laser = cap_variance(result.covariance, config.max_reset_variance) \
                     if result.num_unconstrained else result.covariance
                 hypothesis.information_laser = result.information
             else:

@@ -1,0 +1,49 @@
+"""Scenario events: things that happen to the simulated world during a run, at a simulated time,
+without the localizer being told. The run loop fires each before the scan interval that holds it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from duckiesim.errors import ConfigError
+
+KIDNAP_MIN_DISTANCE_M = 2.0
+
+
+class RunEvent(Protocol):
+    at: float  # simulated seconds
+
+    def apply(self, simulation, driver) -> None: ...
+
+
+@dataclass(frozen=True)
+class KidnapEvent:
+    """Carry the robot to ``to`` (or, None, to a random point of its route 2 m away or more)."""
+
+    at: float
+    to: tuple[float, float, float] | None = None
+
+    def apply(self, simulation, driver) -> None:
+        if self.to is not None:
+            target = np.array(self.to, dtype=float)
+        else:
+            from duckiesim.trajectories import RouteDriver
+
+            if not isinstance(driver, RouteDriver):
+                raise ConfigError("a random kidnap needs a scripted trajectory")
+            index = driver.random_index(simulation.rng, simulation.map_T_base(), KIDNAP_MIN_DISTANCE_M)
+            driver.resume_at(index)
+            target = driver.pose_at(index)
+        simulation.teleport(target)
+
+
+def events_from_config(config) -> list:
+    """The timed events a run configuration asks for, in time order."""
+    events = []
+    if config.kidnap is not None:
+        events.append(KidnapEvent(config.kidnap.at, config.kidnap.to))
+    return sorted(events, key=lambda event: event.at)

@@ -1,0 +1,366 @@
+"""EKF localizers on [x, y, yaw] corrected by registering each scan against the map.
+
+``ekf-icp`` (``EkfIcpLocalizer``): predicted from wheel odometry; each scan is put in the map
+frame through the predicted pose and the laser's extrinsic, registered, and the registered laser
+pose becomes a base pose measurement with the registration's information matrix (zero along
+directions the scan does not constrain), fused with a chi-square gate. Sustained failures start a
+global search (recovery.py); a pose found elsewhere restarts the filter with the registration's
+covariance. Once lost (or with no initial pose), the covariance spans the map until a
+relocalization succeeds.
+
+``ekf-icp-original`` (``OriginalEkfIcpLocalizer``): the original project's method for comparison:
+cmd_vel prediction with Q = I per step, prior I, R = icp_score_scale x fitness, no gate, no recovery
+(with correct time steps and the absolute registered pose, which the original got wrong).
+
+Faults (no valid beam, too few correspondences, a rejected innovation) skip the correction and are
+counted by reason; the filter keeps predicting. Health (tracking / uncertain / lost) comes from
+sustained evidence: how long since the last accepted correction, and how many consecutive scans
+failed or were gated out.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+
+import numpy as np
+
+from duckiesim import se2
+from duckiesim.errors import ConfigError
+from duckiesim.localization import ekf
+from duckiesim.localization.base import Drawables, Estimate, Localizer, LocalizerContext, Measurement
+from duckiesim.localization.registration import get_registration
+from duckiesim.localization.settings import LocalizerConfig
+from duckiesim.maps import grid_to_points
+from duckiesim.scan import scan_to_points
+
+
+class _ScanToMapEkf(Localizer):
+    """What both EKF localizers share: the map, the registration, the counters and the health."""
+
+    supports_unknown_start = False
+
+    def __init__(self, context: LocalizerContext):
+        config: LocalizerConfig = context.settings.localization
+        self.config = config
+        self.sensor = context.sensor
+        self.base_T_laser = context.sensor.base_T_laser
+        self.angles = context.sensor.angles
+        localization_map = context.map
+        self.grid = localization_map.grid
+        # a grid built from laser scans has its surfaces about one range stddev (of the laser that
+        # built it) toward free space
+        self.map_points = grid_to_points(self.grid, surface_offset_m=localization_map.built_by_laser_stddev_m or 0.0)
+        self.registration = get_registration(
+            config.registration.resolved(context.sensor.noise_stddev, self.grid.resolution,
+                                         localization_map.surface_stddev_m),
+            self.map_points)
+        self._extent = _map_extent(self.map_points)
+        self._last_odom = np.asarray(context.initial_odom_T_base, dtype=float)
+        self.applied = 0
+        self.rejected = 0
+        self.skipped = Counter()
+        self.non_positive_dt_steps = 0
+        self._inliers = None
+        self.reset(context.initial_map_T_base)
+
+    # -- the interface ----------------------------------------------------------------------------
+
+    def reset(self, initial_map_T_base: np.ndarray | None) -> None:
+        if initial_map_T_base is None and not self.supports_unknown_start:
+            raise ConfigError(f"the {type(self).__name__} localizer needs an initial pose "
+                              "(an unknown one needs ekf-icp with recovery enabled)")
+        self.lost = initial_map_T_base is None
+        self.state = self._extent[0].copy() if self.lost else np.asarray(initial_map_T_base, dtype=float).copy()
+        self.cov = self._initial_covariance()
+        self._since_accepted = 0.0
+        self._consecutive_failures = 0
+
+    def step(self, measurement: Measurement) -> Estimate:
+        dt = self._checked_dt(measurement.dt)
+        motion = self._predict(measurement, dt)
+        accepted, result = self._correct_or_relocalize(measurement.ranges, motion)
+        if accepted:
+            self._since_accepted, self._consecutive_failures = 0.0, 0
+        else:
+            self._since_accepted += dt
+            self._consecutive_failures += 1
+        self._after_step(measurement.ranges, motion)
+        self._inliers = None if result is None else result.inlier_mask
+        diagnostics = {} if result is None else {"inlier_share": float(result.inlier_share)}
+        return Estimate(self.state.copy(), self.cov.copy(), accepted, self.health(), diagnostics)
+
+    def counters(self) -> dict:
+        return {"corrections_applied": self.applied, "corrections_rejected": self.rejected,
+                "corrections_skipped": int(sum(self.skipped.values())),
+                "corrections_skipped_by_reason": dict(sorted(self.skipped.items())),
+                "non_positive_dt_steps": self.non_positive_dt_steps}
+
+    def drawables(self) -> Drawables:
+        return Drawables(map_points=self.map_points, scan_inliers=self._inliers)
+
+    def health(self) -> str:
+        if self.lost:
+            return "lost"
+        if self._since_accepted >= self.config.uncertain_after_s \
+                or self._consecutive_failures >= self.config.recovery.uncertain_after_failures:
+            return "uncertain"
+        return "tracking"
+
+    # -- the parts the two methods differ in -------------------------------------------------------
+
+    def _initial_covariance(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _predict(self, measurement: Measurement, dt: float) -> np.ndarray:
+        """Predict; returns the base motion the odometry reports since the last step."""
+        raise NotImplementedError
+
+    def _fuse(self, measured_map_T_base: np.ndarray, result, jacobian: np.ndarray) -> bool:
+        """Fuse a registered pose; True if accepted."""
+        raise NotImplementedError
+
+    def _correct_or_relocalize(self, ranges: np.ndarray, motion: np.ndarray):
+        return self.correct(ranges)
+
+    def _after_step(self, ranges: np.ndarray, motion: np.ndarray) -> None:
+        pass
+
+    # -- shared machinery ---------------------------------------------------------------------------
+
+    def _checked_dt(self, dt: float) -> float:
+        """Real logs have repeated and backward stamps: no time passes there (counted)."""
+        if not (np.isfinite(dt) and dt > 0.0):
+            self.non_positive_dt_steps += 1
+            return 0.0
+        return float(dt)
+
+    def _odometry_motion(self, odom_T_base: np.ndarray) -> np.ndarray:
+        return se2.between(self._last_odom, odom_T_base)
+
+    def _laser_jacobian(self, map_T_base: np.ndarray) -> np.ndarray:
+        """d(map_T_laser) / d(map_T_base) for a fixed extrinsic."""
+        lx, ly, _ = self.base_T_laser
+        c, s = np.cos(map_T_base[2]), np.sin(map_T_base[2])
+        return np.array([[1.0, 0.0, -s * lx - c * ly], [0.0, 1.0, c * lx - s * ly], [0.0, 0.0, 1.0]])
+
+    def correct(self, ranges: np.ndarray):
+        """Register the scan and update; returns (accepted, registration result)."""
+        points_laser = scan_to_points(ranges, self.angles)
+        guess = se2.compose(self.state, self.base_T_laser)
+        jacobian = self._laser_jacobian(self.state)
+        result = self.registration.register(points_laser, guess, jacobian @ self.cov @ jacobian.T)
+        if not result.success:
+            self.skipped[re.sub(r"-?\d+(\.\d+)?", "N", result.reason.split(" (")[0])] += 1
+            return False, result
+        measured_map_T_base = se2.compose(result.map_T_laser, se2.inverse(self.base_T_laser))
+        if not self._fuse(measured_map_T_base, result, jacobian):
+            self.rejected += 1
+            return False, result
+        self.applied += 1
+        return True, result
+
+    def _no_knowledge(self) -> np.ndarray:
+        """The covariance of a pose anywhere in the map, facing anywhere."""
+        half_extent = self._extent[1]
+        return np.diag([half_extent[0] ** 2, half_extent[1] ** 2, np.pi ** 2])
+
+
+class OriginalEkfIcpLocalizer(_ScanToMapEkf):
+    """``ekf-icp-original``: the original project's filter (see the module docstring)."""
+
+    def __init__(self, context: LocalizerContext):
+        config = context.settings.localization
+        self.seed_motion = ekf.SeedMotion(config.original_process_variance, 1.0)
+        super().__init__(context)
+
+    def _initial_covariance(self) -> np.ndarray:
+        return self.seed_motion.prior_covariance()
+
+    def _predict(self, measurement: Measurement, dt: float) -> np.ndarray:
+        motion = self._odometry_motion(measurement.odom_T_base)
+        v, w = measurement.cmd_vel
+        self.state, self.cov = self.seed_motion.predict(self.state, self.cov, v, w, dt)
+        self._last_odom = np.asarray(measurement.odom_T_base, dtype=float)
+        return motion
+
+    def _fuse(self, measured_map_T_base, result, jacobian) -> bool:
+        fitness = result.rms_residual_m ** 2
+        R = self.config.icp_score_scale * max(fitness, 1e-12) * np.eye(3)
+        update = ekf.update_pose(self.state, self.cov, measured_map_T_base, R, gate_probability=None)
+        if update.accepted:
+            self.state, self.cov = update.state, update.cov
+        return update.accepted
+
+
+class EkfIcpLocalizer(_ScanToMapEkf):
+    """``ekf-icp``: duckiesim's filter (see the module docstring)."""
+
+    def __init__(self, context: LocalizerContext):
+        self._relocalizer = None
+        self._since_search = np.inf
+        self.relocalizations = 0
+        self._relocalized = False
+        super().__init__(context)
+
+    @property
+    def supports_unknown_start(self) -> bool:
+        return self.config.recovery.enabled
+
+    @property
+    def _recovering(self) -> bool:
+        return self.config.recovery.enabled
+
+    def reset(self, initial_map_T_base: np.ndarray | None) -> None:
+        super().reset(initial_map_T_base)
+        self._relocalized = False
+        if self._relocalizer is not None:
+            self._relocalizer.reset()
+
+    def _initial_covariance(self) -> np.ndarray:
+        return self._no_knowledge() if self.lost else np.diag(np.square(self.config.initial_stddev))
+
+    def _predict(self, measurement: Measurement, dt: float) -> np.ndarray:
+        motion = self._odometry_motion(measurement.odom_T_base)
+        self.state, self.cov = ekf.predict_from_odometry(self.state, self.cov, self._last_odom,
+                                                         measurement.odom_T_base, self.config.motion_noise, dt=dt)
+        self._last_odom = np.asarray(measurement.odom_T_base, dtype=float)
+        self._since_search += dt
+        return motion
+
+    def _fuse(self, measured_map_T_base, result, jacobian) -> bool:
+        # the laser pose is a function of the base pose: information maps as J^T I J
+        information = jacobian.T @ result.information @ jacobian
+        update = ekf.update_pose(self.state, self.cov, measured_map_T_base, information=information,
+                                 gate_probability=self.config.gate_probability)
+        if not update.accepted:
+            return False
+        directions = _directions(information)
+        self.state, self.cov = _no_news_where_unmeasured(self.state, self.cov, update.state,
+                                                         _floor_covariance(update.cov, directions), directions)
+        return True
+
+    def _correct_or_relocalize(self, ranges, motion):
+        if not self.lost:
+            accepted, result = self.correct(ranges)
+            if accepted:
+                self._relocalized = False  # confirmed by a regular correction
+            return accepted, result
+        accepted = self._relocalize(ranges, motion)
+        if not accepted:
+            best = self._recovery().best_pose
+            self.state = best if best is not None else self.state
+            self.cov = self._no_knowledge()
+        return accepted, None
+
+    def _after_step(self, ranges, motion) -> None:
+        if not self._recovering or self.lost:
+            return
+        recovery = self.config.recovery
+        if self._consecutive_failures >= recovery.uncertain_after_failures:
+            # Sustained failures: look for the robot elsewhere (it may have been moved).
+            if self._relocalize(ranges, motion, only_if_elsewhere=True):
+                self._since_accepted, self._consecutive_failures = 0.0, 0
+        if self._since_accepted >= self.config.lost_after_s \
+                or self._consecutive_failures >= self.config.lost_after_rejections:
+            self.lost = True  # say so, and stop claiming a pose the scans no longer support
+            self.cov = self._no_knowledge()
+
+    def health(self) -> str:
+        health = super().health()
+        return "uncertain" if health == "tracking" and self._relocalized else health
+
+    def counters(self) -> dict:
+        return {**super().counters(), "relocalizations": self.relocalizations,
+                "global_searches": 0 if self._relocalizer is None else self._relocalizer.searches}
+
+    def _recovery(self):
+        if self._relocalizer is None:
+            from duckiesim.localization.global_search import GlobalSearch
+            from duckiesim.localization.recovery import Relocalizer
+
+            self._relocalizer = Relocalizer(GlobalSearch(self.grid, self.config.global_search), self.registration,
+                                            self.base_T_laser, self.config.recovery)
+        return self._relocalizer
+
+    def _relocalize(self, ranges: np.ndarray, motion: np.ndarray, only_if_elsewhere: bool = False) -> bool:
+        """One relocalization step; True if the filter was restarted from a found pose."""
+        recovery = self.config.recovery
+        search_allowed = self._since_search >= recovery.search_interval_s
+        relocalizer = self._recovery()
+        searches = relocalizer.searches
+        found = relocalizer.step(scan_to_points(ranges, self.angles), motion, search_allowed)
+        if relocalizer.searches != searches:
+            self._since_search = 0.0
+        if found is None:
+            return False
+        jump = se2.between(self.state, found.map_T_base)
+        if only_if_elsewhere and np.hypot(jump[0], jump[1]) < recovery.min_jump_m \
+                and abs(jump[2]) < np.radians(recovery.min_jump_deg):
+            return False  # the search agrees with the filter: the failures were something else
+        # Restart the filter at the found pose with the registration's own covariance.
+        jacobian_inverse = np.linalg.inv(self._laser_jacobian(found.map_T_base))
+        self.state = found.map_T_base.copy()
+        self.cov = jacobian_inverse @ found.covariance_laser @ jacobian_inverse.T
+        self.cov = 0.5 * (self.cov + self.cov.T)
+        self.lost = False
+        self._relocalized = True  # "uncertain" until a regular correction confirms it
+        self.relocalizations += 1
+        return True
+
+
+def _map_extent(map_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centre pose, half extents) of the map's points."""
+    low, high = map_points.min(axis=0), map_points.max(axis=0)
+    return np.array([*(0.5 * (low + high)), 0.0]), 0.5 * (high - low)
+
+
+def _directions(information: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigen-decomposition of a measurement's information and which directions it measures."""
+    values, vectors = np.linalg.eigh(information)
+    return values, vectors, values > 1e-9 * max(values[-1], 1e-300)
+
+
+def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, directions):
+    """No update may move the estimate or shrink its variance along a direction the scan does
+    not measure.
+
+    The information is exactly zero along each scan's unmeasured direction (a corridor's axis),
+    but on a real grid that direction tilts a little from scan to scan with the map's noise, and
+    40 updates a second would add those slivers up into a confident, wrong position along the axis.
+    """
+    _, vectors, measured = directions
+    unmeasured = vectors[:, ~measured]
+    if unmeasured.shape[1] == 0:
+        return state, cov
+    change = state - prior_state
+    change[2] = se2.wrap_angle(change[2])
+    change = change - unmeasured @ (unmeasured.T @ change)
+    state = prior_state + change
+    state[2] = se2.wrap_angle(state[2])
+    for direction in unmeasured.T:
+        lost = direction @ prior_cov @ direction - direction @ cov @ direction
+        if lost > 0:
+            cov = cov + lost * np.outer(direction, direction)
+    return state, cov
+
+
+def _floor_covariance(cov: np.ndarray, directions) -> np.ndarray:
+    """Keep the posterior no more certain than one scan's registration, in the directions it measures.
+
+    Most of a registration's error comes from the map (a wall's sub-cell offset), and that error is
+    the same for every scan that sees the same walls: fusing 40 scans a second as if independent
+    would shrink the covariance far below the true error (a NEES in the hundreds here). Perfectly
+    correlated measurements add no knowledge, so one scan's covariance is the floor.
+    """
+    values, vectors, measured = directions
+    if not measured.any():
+        return cov
+    basis = vectors[:, measured]
+    measurement_cov = np.diag(1.0 / values[measured])  # in the measured basis
+    deficit = measurement_cov - basis.T @ cov @ basis
+    deficit_values, deficit_vectors = np.linalg.eigh(0.5 * (deficit + deficit.T))
+    positive = np.clip(deficit_values, 0.0, None)
+    raised = basis @ (deficit_vectors * positive) @ deficit_vectors.T @ basis.T
+    result = cov + raised
+    return 0.5 * (result + result.T)

@@ -1,0 +1,201 @@
+"""Typed settings of the localizers (kept apart so that config.py need not import the filters).
+
+Each knob has one default, here or in the section type it names (registration, global search).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from duckiesim.errors import ConfigError
+from duckiesim.localization.global_search import GlobalSearchConfig
+from duckiesim.localization.registration import RegistrationConfig
+
+
+@dataclass(frozen=True)
+class MotionNoise:
+    """Motion noise in the style of Probabilistic Robotics' odometry model, plus a floor.
+
+    For a motion (rot1, trans, rot2) the independent noise variances are
+        var_rot1  = alpha1 rot1^2 + alpha2 trans^2
+        var_trans = alpha3 trans^2 + alpha4 (rot1^2 + rot2^2)
+        var_rot2  = alpha1 rot2^2 + alpha2 trans^2
+    and the floor adds white noise per second of elapsed time, so the covariance keeps growing
+    (never singular) while the robot stands still.
+    """
+
+    alpha1: float = 0.05  # rad^2 of rotation noise per rad^2 of rotation
+    alpha2: float = 0.01  # rad^2 of rotation noise per m^2 of translation
+    alpha3: float = 0.02  # m^2 of translation noise per m^2 of translation
+    alpha4: float = 0.01  # m^2 of translation noise per rad^2 of rotation
+    floor_position_var_per_s: float = 1e-6  # m^2/s, isotropic in x and y
+    floor_yaw_var_per_s: float = 1e-6  # rad^2/s
+
+    def __post_init__(self):
+        for name, value in vars(self).items():
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"motion noise {name} must be a finite number >= 0, got {value!r}")
+
+    def motion_variances(self, rot1, trans, rot2) -> np.ndarray:
+        """(..., 3) variances of (rot1, trans, rot2) for that motion."""
+        rot1, trans, rot2 = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (rot1, trans, rot2)))
+        return np.stack(
+            [
+                self.alpha1 * rot1**2 + self.alpha2 * trans**2,
+                self.alpha3 * trans**2 + self.alpha4 * (rot1**2 + rot2**2),
+                self.alpha1 * rot2**2 + self.alpha2 * trans**2,
+            ],
+            axis=-1,
+        )
+
+    def floor_covariance(self, dt) -> np.ndarray:
+        """(..., 3, 3) state-space floor noise accumulated over dt seconds."""
+        dt = np.asarray(dt, dtype=float)
+        diag = np.array([self.floor_position_var_per_s, self.floor_position_var_per_s, self.floor_yaw_var_per_s])
+        return dt[..., None, None] * np.diag(diag)
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """When and how the ekf-icp localizer relocalizes (duckiesim/recovery.py)."""
+
+    enabled: bool = True
+    uncertain_after_failures: int = 8  # consecutive failed or gated corrections (0.2 s at 40 Hz)
+    search_interval_s: float = 0.25  # at most one global search per this much simulated time
+    max_hypotheses: int = 6
+    min_search_score: float = 0.3
+    min_inlier_share: float = 0.7  # a hypothesis's registration must explain this much of the scan
+    max_failures: int = 2  # a hypothesis that failed more often than this is dropped
+    evidence_margin: float = 1.5  # adopt the leader once it is this far ahead (in summed inlier shares)
+    merge_distance_m: float = 0.2
+    merge_yaw_deg: float = 10.0
+    max_reset_variance: float = 1.0  # caps the variance of an unconstrained direction after a reset
+    min_jump_m: float = 0.2  # a relocalization this far from the estimate replaces it ...
+    min_jump_deg: float = 10.0  # ... as does one this far in yaw
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    initial_stddev: tuple[float, float, float] = (0.3, 0.3, 0.2)  # m, m, rad: the prior's spread
+    gate_probability: float = 0.999
+    motion_noise: MotionNoise = field(default_factory=MotionNoise)
+    icp_score_scale: float = 1.0  # ekf-icp-original: R = scale x fitness (the report gives no value)
+    original_process_variance: float = 1.0  # ekf-icp-original: Q = I per prediction, as the original
+    uncertain_after_s: float = 0.5  # no accepted correction for this long: "uncertain"
+    lost_after_s: float = 1.0  # ... for this long, or this many consecutive rejections: "lost"
+    lost_after_rejections: int = 40
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    # scan-to-map registration; its noise model's sensor and map fields left None are filled from
+    # the robot's laser and the map at run preparation
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    global_search: GlobalSearchConfig = field(default_factory=GlobalSearchConfig)
+
+
+@dataclass(frozen=True)
+class AmclConfig:
+    """Settings of the ``amcl`` localizer (duckiesim/localization/amcl.py).
+
+    Names and defaults follow nav2_amcl's documented parameters (docs.nav2.org, "Configuring
+    AMCL") unless a comment says otherwise; ROS 1 amcl's wiki names differ by a prefix
+    (``odom_alpha1``, ``laser_z_hit``, ``kld_err``, ...).
+    """
+
+    # -- the particle filter --
+    min_particles: int = 500  # nav2 min_particles 500
+    max_particles: int = 2000  # nav2 max_particles 2000
+    pf_err: float = 0.01  # ROS 1 amcl kld_err 0.01 (nav2's pf_err default is 0.05)
+    pf_z: float = 0.99  # nav2 pf_z 0.99
+    kld_bin_xy_m: float = 0.5  # amcl's pf_kdtree cell size, hard-coded (pf.c: 0.50 m) ...
+    kld_bin_yaw_deg: float = 10.0  # ... and 10 deg; not a parameter in amcl
+    resample_interval: int = 1  # nav2 resample_interval 1
+    # -- the odometry motion model (nav2 DifferentialMotionModel, ROS 1 odom_model_type "diff") --
+    alpha1: float = 0.2  # nav2 alpha1 0.2: rotation noise from rotation
+    alpha2: float = 0.2  # nav2 alpha2 0.2: rotation noise from translation
+    alpha3: float = 0.2  # nav2 alpha3 0.2: translation noise from translation
+    alpha4: float = 0.2  # nav2 alpha4 0.2: translation noise from rotation
+    update_min_d: float = 0.25  # nav2 update_min_d 0.25 m (here: Euclidean; nav2 tests |dx|, |dy| apart)
+    update_min_a: float = 0.2  # nav2 update_min_a 0.2 rad
+    # -- the likelihood-field laser model (nav2 laser_model_type "likelihood_field") --
+    laser_likelihood_max_dist: float = 2.0  # nav2 laser_likelihood_max_dist 2.0 m
+    laser_min_range: float = -1.0  # nav2 laser_min_range -1.0: <= 0 uses the sensor's range_min
+    laser_max_range: float = -1.0  # ROS 1 laser_max_range -1.0 (nav2's default is 100.0): the sensor's
+    max_beams: int = 60  # nav2 max_beams 60
+    z_hit: float = 0.5  # nav2 z_hit 0.5
+    z_rand: float = 0.5  # nav2 z_rand 0.5
+    sigma_hit: float = 0.2  # nav2 sigma_hit 0.2 m
+    # -- recovery (Augmented MCL). nav2's defaults are 0.0 and 0.0 (recovery off); these are the
+    # values ROS 1 amcl's wiki suggests ("a good value might be 0.001" / "0.1"), so that a kidnapped
+    # robot is found again --
+    recovery_alpha_slow: float = 0.001
+    recovery_alpha_fast: float = 0.1
+    # amcl zeroes w_slow and w_fast after every injection "to avoid spiraling off into complete
+    # randomness"; that also ends injection one update after a kidnap. duckiesim instead averages
+    # the likelihood over the particles that were not just injected (no spiral) and keeps the
+    # averages, as Probabilistic Robotics' Augmented_MCL (table 8.3). True: amcl's reset.
+    recovery_reset_averages: bool = False
+    # -- the initial pose's spread --
+    initial_cov_xx: float = 0.25  # nav2 initial_cov_xx 0.5 * 0.5 m^2
+    initial_cov_yy: float = 0.25  # nav2 initial_cov_yy 0.5 * 0.5 m^2
+    initial_cov_aa: float = 0.06853891945200942  # nav2 initial_cov_aa (pi/12)^2 rad^2
+    # -- duckiesim's own (amcl has no health or covariance floor) --
+    covariance_floor_xy: float = 1e-6  # m^2 added to x and y variance: SPD even if particles coincide
+    covariance_floor_yaw: float = 1e-6  # rad^2 added to yaw variance
+    tracking_min_cluster_weight: float = 0.8  # "tracking": the best cluster holds this share, ...
+    tracking_max_position_stddev_m: float = 0.5  # ... its position stddev (major axis) is under this ...
+    tracking_max_yaw_stddev_rad: float = 0.3  # ... and its yaw stddev under this
+    lost_max_cluster_weight: float = 0.5  # "lost": the best cluster holds less than this share, ...
+    lost_min_position_stddev_m: float = 1.0  # ... or spreads more than this (a global start) ...
+    lost_min_yaw_stddev_rad: float = 1.0  # ... or this in yaw ...
+    lost_min_injection: float = 0.5  # ... or more than this share of particles is being injected
+
+    def __post_init__(self):
+        import math
+
+        from duckiesim.errors import ConfigError
+
+        def _amcl_error(key: str, rule: str) -> ConfigError:
+            return ConfigError(f"amcl.{key} {rule}")
+
+        for name, value in vars(self).items():
+            if name == "recovery_reset_averages":
+                if not isinstance(value, bool):
+                    raise _amcl_error(name, f"must be true or false, got {value!r}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise _amcl_error(name, f"must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise _amcl_error(name, f"must be finite, got {value!r}")
+            if name not in ("laser_min_range", "laser_max_range") and value < 0:
+                raise _amcl_error(name, f"must be >= 0, got {value!r}")
+        for name in ("min_particles", "max_particles", "resample_interval", "max_beams"):
+            if not isinstance(getattr(self, name), int):
+                raise _amcl_error(name, f"must be an integer, got {getattr(self, name)!r}")
+        if self.min_particles < 1:
+            raise _amcl_error("min_particles", "must be >= 1")
+        if self.max_particles < self.min_particles:
+            raise _amcl_error("max_particles", "must be >= min_particles")
+        if self.resample_interval < 1:
+            raise _amcl_error("resample_interval", "must be >= 1")
+        if self.max_beams < 2:
+            raise _amcl_error("max_beams", "must be >= 2 (nav2 skips the laser update below 2)")
+        for name in ("pf_err", "kld_bin_xy_m", "kld_bin_yaw_deg", "laser_likelihood_max_dist",
+                     "sigma_hit"):
+            if not getattr(self, name) > 0:
+                raise _amcl_error(name, f"must be > 0, got {getattr(self, name)!r}")
+        if not self.pf_err < 1:
+            raise _amcl_error("pf_err", f"must be < 1, got {self.pf_err!r}")
+        if self.kld_bin_yaw_deg > 360:
+            raise _amcl_error("kld_bin_yaw_deg", f"must be <= 360, got {self.kld_bin_yaw_deg!r}")
+        if not self.z_hit + self.z_rand > 0:
+            raise _amcl_error("z_hit", "plus z_rand must be > 0")
+        for name in ("recovery_alpha_slow", "recovery_alpha_fast", "tracking_min_cluster_weight",
+                     "lost_max_cluster_weight", "lost_min_injection"):
+            if getattr(self, name) > 1:
+                raise _amcl_error(name, f"must be <= 1, got {getattr(self, name)!r}")
+        if self.recovery_alpha_slow > self.recovery_alpha_fast:
+            raise _amcl_error("recovery_alpha_slow", "must be <= recovery_alpha_fast")
+        if 0 < self.laser_max_range <= self.laser_min_range:
+            raise _amcl_error("laser_max_range", "must be > laser_min_range (or <= 0: the sensor's)")

@@ -1,0 +1,49 @@
+"""Which map a localizer is given, and what is known of it: run preparation resolves this, so no
+localizer needs to know about worlds or shipped files.
+
+``--map``, else the map a world was made from, else a shipped world's shipped map, else (a world
+without one) a grid rasterized from the world's true geometry. A map built by ``duckiesim map``
+has PREFIX.json beside it with the noise of the laser that built it and its measured surface error.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from duckiesim import resources
+from duckiesim.localization.base import LocalizationMap
+from duckiesim.maps import load_map
+
+RASTERIZED_LABEL = "rasterized from the world's geometry"
+
+
+def resolve_localization_map(map_path: str | None, world, laser_noise_stddev: float) -> LocalizationMap:
+    """The map for a run. ``laser_noise_stddev``: assumed for the laser that built a map whose
+    figures do not say (the run's own laser)."""
+    from duckiesim.world import reference_grid
+
+    if map_path is not None:
+        label = str(map_path)
+    elif Path(world.source).suffix in (".yaml", ".yml"):  # a world made from a map: that map
+        label = world.source
+    else:
+        shipped = resources.maps_dir() / f"{world.name}.yaml"
+        if Path(world.source).resolve().parent == resources.worlds_dir().resolve() and shipped.is_file():
+            label = str(shipped)
+        else:
+            return LocalizationMap(reference_grid(world), RASTERIZED_LABEL)
+    grid = load_map(label, require_occupied=True)
+    return LocalizationMap(grid, label,
+                           built_by_laser_stddev_m=_map_figure(label, "laser_noise_stddev_m", laser_noise_stddev),
+                           surface_stddev_m=_map_figure(label, "surface_points_stddev_m", None))
+
+
+def _map_figure(map_yaml: str, key: str, default):
+    """A figure ``duckiesim map`` wrote beside a map (PREFIX.json), if there is one."""
+    figures = Path(map_yaml).with_suffix(".json")
+    try:
+        value = json.loads(figures.read_text()).get(key) if figures.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        value = None
+    return float(value) if isinstance(value, (int, float)) and value >= 0 else default
