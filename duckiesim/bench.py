@@ -95,27 +95,46 @@ def bench_run(quick: bool) -> dict:
             "run_none_realtime_factor": duration / wall}
 
 
+BENCH_LOCALIZERS = ("ekf-icp", "ekf-icp-original", "amcl")
+
+
 def bench_localizer(quick: bool) -> dict:
-    """Per-scan localization time (predict + register + update), and a whole run's realtime factor."""
+    """Per-scan localization time (predict + correct) of each built-in localizer on the same
+    nominal run, wall and CPU, in this one process; a whole run's realtime factor; amcl's cost
+    as a ratio to ekf-icp's (what travels between machines)."""
     from duckiesim.config import RunConfig
-    from duckiesim.runner import execute, prepare
+    from duckiesim.runner import execute, prepare, summarize
 
     duration = 10.0 if quick else 60.0
-    setup = prepare(RunConfig(duration=duration, localizer="ekf-icp"))
-    localizer, step_seconds = setup.localizer, []
-    original = localizer.step
+    figures = {}
+    for name in BENCH_LOCALIZERS:
+        setup = prepare(RunConfig(duration=duration, localizer=name))
+        localizer, step_seconds = setup.localizer, []
+        original = localizer.step
 
-    def timed_step(*args):
-        began = time.perf_counter()
-        estimate = original(*args)
-        step_seconds.append(time.perf_counter() - began)
-        return estimate
+        def timed_step(measurement, original=original, step_seconds=step_seconds):
+            began = time.perf_counter()
+            estimate = original(measurement)
+            step_seconds.append(time.perf_counter() - began)
+            return estimate
 
-    localizer.step = timed_step
-    _, _, wall = execute(setup, progress=False)
-    step_us = np.array(step_seconds) * 1e6
-    return {"localize_us_median": float(np.median(step_us)), "localize_us_p95": float(np.percentile(step_us, 95)),
-            "run_ekf_icp_realtime_factor": duration / wall}
+        localizer.step = timed_step
+        log, _, wall = execute(setup, progress=False)
+        metrics = summarize(setup, log, wall)
+        step_us = np.array(step_seconds) * 1e6
+        key = name.replace("-", "_")
+        figures.update({f"localize_{key}_us_median": float(np.median(step_us)),
+                        f"localize_{key}_us_p95": float(np.percentile(step_us, 95)),
+                        f"localize_{key}_cpu_s_per_sim_s": metrics["localizer_cpu_s_per_sim_s"],
+                        f"localize_{key}_ate_rmse_m": metrics["ate_rmse_m"],
+                        f"run_{key}_realtime_factor": duration / wall})
+    figures["localize_us_median"] = figures["localize_ekf_icp_us_median"]  # the names bench.json had
+    figures["localize_us_p95"] = figures["localize_ekf_icp_us_p95"]
+    figures["amcl_over_ekf_icp_us_median"] = figures["localize_amcl_us_median"] / figures["localize_ekf_icp_us_median"]
+    figures["amcl_over_ekf_icp_cpu_per_sim_s"] = (figures["localize_amcl_cpu_s_per_sim_s"]
+                                                  / figures["localize_ekf_icp_cpu_s_per_sim_s"])
+    figures["amcl_over_ekf_icp_ate"] = figures["localize_amcl_ate_rmse_m"] / figures["localize_ekf_icp_ate_rmse_m"]
+    return figures
 
 
 def bench_mapping(quick: bool) -> dict:

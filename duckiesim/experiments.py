@@ -20,13 +20,15 @@ from duckiesim import outputs, resources
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError
 
-SCENARIO_KEYS = {"description", "run", "seeds", "variants", "columns"}
+SCENARIO_KEYS = {"description", "run", "seeds", "variants", "columns", "isolate"}
 VARIANT_KEYS = {"name", "run"}
 SUMMARY_COLUMNS = ("ate_rmse_m", "ate_max_m", "yaw_rmse_deg", "nees_mean", "nees_frac_below_chi2_99",
                    "corrections_applied", "corrections_rejected", "corrections_skipped", "realtime_factor")
 KIDNAP_COLUMNS = ("kidnap_error_before_m", "kidnap_error_peak_m", "kidnap_noticed_after_s",
                   "kidnap_recovered_after_s", "final_error_m", "localized_after_s", "tracking_while_wrong_max_s",
                   "relocalizations")
+CPU_COLUMNS = ("localizer_cpu_ms_median", "localizer_cpu_ms_p95", "localizer_cpu_s_per_sim_s", "particles_mean",
+               "peak_rss_mb")
 NEVER_COLUMNS = ("kidnap_noticed_after_s", "kidnap_recovered_after_s", "localized_after_s")
 
 
@@ -44,6 +46,7 @@ class Scenario:
     description: str
     runs: tuple[Run, ...]
     columns: tuple[str, ...] = SUMMARY_COLUMNS
+    isolate: bool = False  # each run in a fresh process: its peak memory is its own (peak_rss_mb)
 
 
 def _merge(base: dict, override: dict) -> dict:
@@ -94,13 +97,16 @@ def load_scenario(name_or_path: str) -> Scenario:
             config = configuration.from_dict(RunConfig, {**merged, "seed": seed}, f"{where} ({variant['name']})")
             runs.append(Run(str(variant["name"]), seed, config))
     columns = data.get("columns", list(SUMMARY_COLUMNS))
-    known_columns = SUMMARY_COLUMNS + KIDNAP_COLUMNS
+    known_columns = SUMMARY_COLUMNS + KIDNAP_COLUMNS + CPU_COLUMNS
     if not isinstance(columns, list) or any(c not in known_columns for c in columns):
         raise ConfigError(f"{path}: 'columns' must be a list of: {', '.join(known_columns)}")
     names = [v["name"] for v in variants]
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: variant names must be unique")
-    return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs), tuple(columns))
+    isolate = data.get("isolate", False)
+    if not isinstance(isolate, bool):
+        raise ConfigError(f"{path}: 'isolate' must be true or false")
+    return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs), tuple(columns), isolate)
 
 
 def _format(value) -> str:
@@ -146,28 +152,53 @@ def summary_markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _run_in_this_process(config: RunConfig, folder: Path) -> tuple[dict, bool]:
+    from duckiesim.runner import run
+
+    result = run(config, folder, progress=False)
+    return result.metrics, result.interrupted
+
+
+def _run_isolated(config: RunConfig, folder: Path) -> tuple[dict, bool]:
+    """In a child process of its own; adds the child's peak resident memory."""
+    import resource
+
+    metrics, interrupted = _run_in_this_process(config, folder)
+    metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    return metrics, interrupted
+
+
 def run_scenario(scenario: Scenario, out: Path, progress: bool = True) -> tuple[dict, bool]:
     """Run every (variant, seed); returns (summary, interrupted). Finished runs are whole on disk."""
     from tqdm import tqdm
 
-    from duckiesim.runner import run
-
     folder = out / scenario.name
     rows, interrupted = [], False
+    pool = None
+    if scenario.isolate:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"), max_tasks_per_child=1)
     with tqdm(total=len(scenario.runs), unit="run", disable=not progress, desc=scenario.name) as bar:
         for item in scenario.runs:
             run_folder = folder / item.variant / f"seed{item.seed}"
             try:
-                result = run(item.config, run_folder, progress=False)
+                if pool is None:
+                    metrics, run_interrupted = _run_in_this_process(item.config, run_folder)
+                else:
+                    metrics, run_interrupted = pool.submit(_run_isolated, item.config, run_folder).result()
             except KeyboardInterrupt:
                 interrupted = True
                 break
-            if result.interrupted:  # Ctrl-C inside the run: its partial files are whole too
+            if run_interrupted:  # Ctrl-C inside the run: its partial files are whole too
                 interrupted = True
                 break
             rows.append({"variant": item.variant, "seed": item.seed, "folder": str(run_folder),
-                         **{k: result.metrics.get(k) for k in scenario.columns if k in result.metrics}})
+                         **{k: metrics.get(k) for k in scenario.columns if k in metrics}})
             bar.update()
+    if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
     summary = summarize(scenario, rows)
     summary["interrupted"] = interrupted
     outputs.write_json(folder / "summary.json", summary)

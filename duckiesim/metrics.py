@@ -161,3 +161,14 @@ def kidnap_metrics(stamps, true_poses, est_poses, health, kidnap_at: float) -> d
             "kidnap_error_peak_m": float(error[after].max()) if after.any() else None,
             "kidnap_noticed_after_s": noticed,
             "kidnap_recovered_after_s": recovered, "final_error_m": float(error[-1])}
+
+
+def cpu_metrics(step_cpu_s, sim_seconds: float) -> dict:
+    """CPU time of a localizer's steps: per update (median, p95, ms) and per simulated second
+    (the share of one core it needs to keep up with real time). Machine-dependent, like wall time."""
+    step_cpu_s = np.asarray(step_cpu_s, dtype=float)
+    if not len(step_cpu_s):
+        return {}
+    return {"localizer_cpu_ms_median": float(1e3 * np.median(step_cpu_s)),
+            "localizer_cpu_ms_p95": float(1e3 * np.percentile(step_cpu_s, 95)),
+            "localizer_cpu_s_per_sim_s": float(step_cpu_s.sum() / sim_seconds) if sim_seconds > 0 else None}

@@ -23,7 +23,7 @@ from duckiesim.localization import registry
 from duckiesim.localization.base import (Drawables, LocalizationMap, Localizer, LocalizerContext, Measurement,
                                          SensorDescription)
 from duckiesim.map_source import resolve_localization_map
-from duckiesim.metrics import health_metrics, kidnap_metrics, relative_drift, trajectory_metrics
+from duckiesim.metrics import cpu_metrics, health_metrics, kidnap_metrics, relative_drift, trajectory_metrics
 from duckiesim.robot import RobotDescription, load_robot
 from duckiesim.sim import SimConfig, Simulation
 from duckiesim.trajectories import Driver, RouteDriver, make_driver
@@ -44,8 +44,9 @@ class RunLog:
     covariances: list = field(default_factory=list)
     corrected: list = field(default_factory=list)
     health: list = field(default_factory=list)
+    localizer_cpu_s: list = field(default_factory=list)  # CPU seconds of each localizer step
 
-    def append(self, frame, estimate, save_scans: bool) -> None:
+    def append(self, frame, estimate, save_scans: bool, cpu_s: float | None = None) -> None:
         self.stamps.append(frame.stamp)
         self.map_T_base.append(frame.map_T_base)
         self.odom_T_base.append(frame.odom_T_base)
@@ -57,6 +58,7 @@ class RunLog:
             self.covariances.append(estimate.covariance)
             self.corrected.append(estimate.corrected)
             self.health.append(estimate.health)
+            self.localizer_cpu_s.append(cpu_s)
 
 
 @dataclass
@@ -190,14 +192,16 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
             v, w = driver.command(simulation.time, map_T_base)
             simulation.set_cmd_vel(v, w)
             frame = simulation.advance_to_next_scan()
-            estimate = None
+            estimate = cpu_s = None
             if localizer is not None:
-                estimate = localizer.step(Measurement(stamp=frame.stamp, dt=frame.stamp - previous_stamp,
-                                                      ranges=frame.ranges, sensor=setup.sensor,
-                                                      odom_T_base=frame.odom_T_base, cmd_vel=(v, w)))
+                measurement = Measurement(stamp=frame.stamp, dt=frame.stamp - previous_stamp, ranges=frame.ranges,
+                                          sensor=setup.sensor, odom_T_base=frame.odom_T_base, cmd_vel=(v, w))
+                began = time.process_time()
+                estimate = localizer.step(measurement)
+                cpu_s = time.process_time() - began
             previous_stamp = frame.stamp
             map_T_base = frame.map_T_base
-            log.append(frame, estimate, config.save_scans)  # all of a scan or none of it
+            log.append(frame, estimate, config.save_scans, cpu_s)  # all of a scan or none of it
             drawables = localizer.drawables() if localizer is not None else Drawables()
             viz.log_step(index, frame, estimate, drawables)
             if on_step is not None:
@@ -237,6 +241,7 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         metrics.update(trajectory_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
                                           np.array(log.covariances), np.array(log.corrected)))
         metrics.update(setup.localizer.counters())
+        metrics.update(cpu_metrics(np.array(log.localizer_cpu_s), sim_seconds))
         stamps, true, estimates = np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates)
         metrics.update(health_metrics(stamps, true, estimates, np.array(log.health)))
         if config.kidnap is not None:

@@ -7,6 +7,6 @@ columns: [kidnap_error_before_m, kidnap_error_peak_m, kidnap_noticed_after_s, ki
           tracking_while_wrong_max_s, final_error_m, relocalizations, ate_rmse_m]
 variants:
   - {name: default/ekf-icp, run: {world: default, trajectory: figure8, localizer: ekf-icp}}
-  - {name: default/ekf-icp-seed, run: {world: default, trajectory: figure8, localizer: ekf-icp-seed}}
+  - {name: default/ekf-icp-original, run: {world: default, trajectory: figure8, localizer: ekf-icp-original}}
   - {name: office/ekf-icp, run: {world: office, trajectory: explore, localizer: ekf-icp}}
-  - {name: office/ekf-icp-seed, run: {world: office, trajectory: explore, localizer: ekf-icp-seed}}
+  - {name: office/ekf-icp-original, run: {world: office, trajectory: explore, localizer: ekf-icp-original}}

@@ -23,7 +23,7 @@ variants:
 def test_list_names_every_shipped_scenario(capsys):
     assert main(["experiment", "--list"]) == 0
     listed = {line.split()[0] for line in capsys.readouterr().out.strip().splitlines()}
-    assert {"nominal", "map-mismatch", "kidnapped", "noise-sweep", "seed-vs-duckiesim", "corridor"} <= listed
+    assert {"nominal", "map-mismatch", "kidnapped", "noise-sweep", "original-vs-duckiesim", "corridor"} <= listed
 
 
 def test_every_shipped_scenario_is_valid():
@@ -72,7 +72,7 @@ def test_ctrl_c_keeps_finished_runs_whole_and_exits_nonzero(tmp_path, capsys, mo
 
     path = tmp_path / "tiny.yaml"
     path.write_text(TINY)
-    real_run, calls = run_module.run, []
+    real_run, calls = run_module.run, []  # experiments call duckiesim.runner.run
 
     def run_then_interrupt(*args, **kwargs):
         calls.append(1)

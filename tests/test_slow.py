@@ -13,14 +13,14 @@ def _variants(summary):
 
 
 def test_figure8_120s_seeds_0_to_4_meet_the_localization_targets(tmp_path):
-    summary, interrupted = run_scenario(load_scenario("seed-vs-duckiesim"), tmp_path, progress=False)
+    summary, interrupted = run_scenario(load_scenario("original-vs-duckiesim"), tmp_path, progress=False)
     assert not interrupted
     ours = [row for row in summary["runs"] if row["variant"] == "ekf-icp"]
     assert [row["seed"] for row in ours] == [0, 1, 2, 3, 4]
     for row in ours:
         assert row["ate_rmse_m"] <= 0.015 and row["ate_max_m"] <= 0.05 and row["yaw_rmse_deg"] <= 0.5
         assert 1.0 <= row["nees_mean"] <= 6.0 and row["nees_frac_below_chi2_99"] >= 0.9
-    assert len([row for row in summary["runs"] if row["variant"] == "ekf-icp-seed"]) == 5
+    assert len([row for row in summary["runs"] if row["variant"] == "ekf-icp-original"]) == 5
 
 
 def test_kidnapped_40_trials_notice_recover_and_never_claim_a_wrong_pose(tmp_path):
