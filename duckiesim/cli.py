@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import re
 import sys
 from pathlib import Path
 
@@ -19,16 +18,35 @@ EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
+    def parse_known_args(self, args=None, namespace=None):
+        words = sys.argv[1:] if args is None else list(args)
+        return super().parse_known_args(_glue_pose_values(words), namespace)
+
     def error(self, message: str):  # one line, no usage block: scripts parse it
         command = self.prog.split(" ", 1)[1] if " " in self.prog else ""
         raise DuckiesimError(f"{command}: {message}" if command else message)
 
 
-# A pose value may start with '-' (``--start -1,2,0``): argparse takes such a word for an option
-# unless it "looks like a negative number", and before Python 3.13 only a bare number does. The run
-# and map parsers get the test of later Pythons (a '-' then a digit, or '.' and a digit), widened to
-# -inf/-nan so that those reach _pose and its clear message; none of their options looks like that.
-_NEGATIVE_VALUE = re.compile(r"-\.?\d|-(inf|nan)", re.IGNORECASE)
+# A pose value may start with '-' (``--start -1,2,0``), which argparse takes for an option (only a
+# bare number "looks negative" to it): the word after a pose option is glued to it first
+# (``--start=-1,2,0``), so any value, -inf and -nan included, reaches _pose and its clear message.
+POSE_OPTIONS = ("--start", "--initial-pose")
+
+
+def _glue_pose_values(argv: list[str]) -> list[str]:
+    glued, words = [], iter(argv)
+    for word in words:
+        if word == "--":
+            glued += [word, *words]
+            break
+        value = next(words, None) if word in POSE_OPTIONS else None
+        if value is None:
+            glued.append(word)
+        elif value.startswith("--"):  # a missing value: argparse says so
+            glued += [word, value]
+        else:
+            glued.append(f"{word}={value}")
+    return glued
 
 
 def _pose(text: str) -> tuple[float, float, float]:
@@ -93,7 +111,6 @@ def _build_parser() -> argparse.ArgumentParser:
                      help=f"{' | '.join(_localizer_names())} (default ekf-icp), or a plug-in's module:Class")
     run.add_argument("--initial-pose", type=_pose_or_unknown, default=None, metavar="X,Y,YAW|unknown",
                      help="start pose told to the localizer (default: the true start; unknown: no prior)")
-    run._negative_number_matcher = _NEGATIVE_VALUE  # --start/--initial-pose -1,2,0 (see _NEGATIVE_VALUE)
     run.add_argument("--save-scans", action="store_const", const=True, default=None, help="write scans.npz")
     run.add_argument("--out", default=None, help="folder for the result files")
     views = run.add_mutually_exclusive_group()
@@ -107,7 +124,6 @@ def _build_parser() -> argparse.ArgumentParser:
                          help="YAML run configuration; its mapping section tunes the map (options below override it)")
     mapping.add_argument("--world", default=None, help="shipped world name or MJCF file (default: default)")
     mapping.add_argument("--start", type=_pose, default=None, metavar="X,Y,YAW", help="true start pose")
-    mapping._negative_number_matcher = _NEGATIVE_VALUE  # --start -1,2,0 (see _NEGATIVE_VALUE)
     map_drivers = mapping.add_mutually_exclusive_group()
     map_drivers.add_argument("--trajectory", default=None, help="explore (default) | square | figure8 | waypoint file")
     map_drivers.add_argument("--teleop", action="store_const", const=True, default=None, help="drive with the keyboard")

@@ -14,18 +14,14 @@ from pathlib import Path
 
 import yaml
 
+from duckiesim.drive import EncoderNoise
 from duckiesim.errors import ConfigError
-
-@dataclass(frozen=True)
-class EncoderConfig:
-    noise_stddev_per_rad: float = 0.0  # wheel-angle noise, rad per sqrt(rad) turned
-    slip: float = 0.0  # fractional radius error: left looks faster, right slower
-
 
 @dataclass(frozen=True)
 class SimulationConfig:
     wheel_acceleration: float = 10.0  # rad/s^2
-    encoders: EncoderConfig = field(default_factory=EncoderConfig)
+    max_timestep: float = 0.002  # s: the physics step is the largest at most this that divides the laser period
+    encoders: EncoderNoise = field(default_factory=EncoderNoise)
 
 
 @dataclass(frozen=True)
@@ -59,7 +55,8 @@ class Kidnap:
     """Move the robot at simulated time ``at`` to ``to`` without telling the localizer."""
 
     at: float
-    to: tuple[float, float, float] | None = None  # None: a random point of the path, 2 m away or more
+    to: tuple[float, float, float] | None = None  # None: a random point of the path, ...
+    min_distance_m: float = 2.0  # ... at least this far from where the robot is
 
 
 from duckiesim.localization.settings import AmclConfig, LocalizerConfig  # noqa: E402
@@ -103,6 +100,8 @@ class RunConfig:
             raise ConfigError("give either start or random_start, not both")
         if self.simulation.wheel_acceleration <= 0:
             raise ConfigError("simulation.wheel_acceleration must be positive")
+        if not 0 < self.simulation.max_timestep <= 0.1:
+            raise ConfigError("simulation.max_timestep must be in (0, 0.1] s")
         if self.simulation.encoders.noise_stddev_per_rad < 0:
             raise ConfigError("simulation.encoders.noise_stddev_per_rad must not be negative")
 

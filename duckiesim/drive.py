@@ -35,10 +35,10 @@ class DiffDriveGeometry:
 
 @dataclass(frozen=True)
 class EncoderNoise:
-    """Per-increment noise: stddev = ``stddev_per_rad`` x sqrt(|delta angle|) (a random walk)."""
+    """Per-increment noise: stddev = ``noise_stddev_per_rad`` x sqrt(|delta angle|) (a random walk)."""
 
-    stddev_per_rad: float = 0.0
-    slip: float = 0.0
+    noise_stddev_per_rad: float = 0.0  # wheel-angle noise, rad per sqrt(rad) turned
+    slip: float = 0.0  # fractional radius error: left looks faster, right slower
 
 
 class WheelOdometry:
@@ -67,8 +67,8 @@ class WheelOdometry:
             return self.odom_T_base
         delta = angles - self._last_angles
         self._last_angles = angles
-        if self.noise.stddev_per_rad > 0:
-            delta = delta + self.rng.normal(0.0, 1.0, 2) * self.noise.stddev_per_rad * np.sqrt(np.abs(delta))
+        if self.noise.noise_stddev_per_rad > 0:
+            delta = delta + self.rng.normal(0.0, 1.0, 2) * self.noise.noise_stddev_per_rad * np.sqrt(np.abs(delta))
         delta = delta * np.array([1.0 + self.noise.slip, 1.0 - self.noise.slip])
         distance, rotation = self.geometry.twist(delta[0], delta[1])
         x, y, yaw = self._odom_T_axle

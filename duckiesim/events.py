@@ -11,9 +11,6 @@ import numpy as np
 
 from duckiesim.errors import ConfigError
 
-KIDNAP_MIN_DISTANCE_M = 2.0
-
-
 class RunEvent(Protocol):
     at: float  # simulated seconds
 
@@ -22,10 +19,12 @@ class RunEvent(Protocol):
 
 @dataclass(frozen=True)
 class KidnapEvent:
-    """Carry the robot to ``to`` (or, None, to a random point of its route 2 m away or more)."""
+    """Carry the robot to ``to`` (or, None, to a random point of its route at least
+    ``min_distance_m`` away)."""
 
     at: float
     to: tuple[float, float, float] | None = None
+    min_distance_m: float = 2.0
 
     def apply(self, simulation, driver) -> None:
         if self.to is not None:
@@ -35,7 +34,7 @@ class KidnapEvent:
 
             if not isinstance(driver, RouteDriver):
                 raise ConfigError("a random kidnap needs a scripted trajectory")
-            index = driver.random_index(simulation.rng, simulation.map_T_base(), KIDNAP_MIN_DISTANCE_M)
+            index = driver.random_index(simulation.rng, simulation.map_T_base(), self.min_distance_m)
             driver.resume_at(index)
             target = driver.pose_at(index)
         simulation.teleport(target)
@@ -45,5 +44,5 @@ def events_from_config(config) -> list:
     """The timed events a run configuration asks for, in time order."""
     events = []
     if config.kidnap is not None:
-        events.append(KidnapEvent(config.kidnap.at, config.kidnap.to))
+        events.append(KidnapEvent(config.kidnap.at, config.kidnap.to, config.kidnap.min_distance_m))
     return sorted(events, key=lambda event: event.at)

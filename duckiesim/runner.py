@@ -16,7 +16,6 @@ import numpy as np
 from duckiesim import config as configuration
 from duckiesim import outputs, se2, tum
 from duckiesim.config import RunConfig
-from duckiesim.drive import EncoderNoise
 from duckiesim.errors import ConfigError
 from duckiesim.events import KidnapEvent, events_from_config
 from duckiesim.localization import registry
@@ -25,7 +24,7 @@ from duckiesim.localization.base import (Drawables, LocalizationMap, Localizer, 
 from duckiesim.map_source import resolve_localization_map
 from duckiesim.metrics import cpu_metrics, health_metrics, kidnap_metrics, relative_drift, trajectory_metrics
 from duckiesim.robot import RobotDescription, load_robot
-from duckiesim.sim import SimConfig, Simulation
+from duckiesim.sim import Simulation
 from duckiesim.trajectories import Driver, RouteDriver, make_driver
 from duckiesim.viz import NullViz, Viz
 from duckiesim.world import World, build_world
@@ -147,10 +146,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
         start_index = route_driver.random_index(rng)
         start = route_driver.pose_at(start_index)
     world = build_world(robot, config.world, start, *changes)
-    encoders = config.simulation.encoders
-    sim_config = SimConfig(config.simulation.wheel_acceleration,
-                           EncoderNoise(encoders.noise_stddev_per_rad, encoders.slip))
-    simulation = Simulation(world, robot, rng, sim_config)
+    simulation = Simulation(world, robot, rng, config.simulation)
     if driver is None:
         driver = make_driver(config.trajectory, world.spawn_map_T_base, world.routes, world.source)
         if start_index is not None:

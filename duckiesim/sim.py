@@ -14,19 +14,11 @@ import mujoco
 import numpy as np
 
 from duckiesim import se2
-from duckiesim.drive import DiffDriveGeometry, EncoderNoise, WheelOdometry
+from duckiesim.config import SimulationConfig
+from duckiesim.drive import DiffDriveGeometry, WheelOdometry
 from duckiesim.lidar import Lidar
 from duckiesim.robot import RobotDescription
 from duckiesim.world import World
-
-MAX_TIMESTEP = 0.002
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    wheel_acceleration: float = 10.0  # rad/s^2 ramp on the wheel speed targets
-    encoder_noise: EncoderNoise = EncoderNoise()
-
 
 @dataclass(frozen=True)
 class SensorFrame:
@@ -41,13 +33,14 @@ class SensorFrame:
 
 class Simulation:
     def __init__(self, world: World, robot: RobotDescription, rng: np.random.Generator,
-                 config: SimConfig = SimConfig()):
+                 config: SimulationConfig | None = None):
         self.world = world
         self.robot = robot
+        config = config if config is not None else SimulationConfig()
         self.config = config
         self.model = world.model
         period = robot.laser.period
-        timestep = min(self.model.opt.timestep, MAX_TIMESTEP)
+        timestep = min(self.model.opt.timestep, config.max_timestep)
         self.steps_per_scan = max(1, math.ceil(period / timestep - 1e-9))
         self.model.opt.timestep = period / self.steps_per_scan
         self.data = mujoco.MjData(self.model)
@@ -55,7 +48,7 @@ class Simulation:
         self.geometry = DiffDriveGeometry(robot.wheel_radius, robot.wheel_separation, robot.axle_x)
         self.rng = rng  # the run's one generator: sensors, encoders and scripted events draw from it
         self.lidar = Lidar(self.model, robot.laser, rng)
-        self.odometry = WheelOdometry(self.geometry, config.encoder_noise, rng)
+        self.odometry = WheelOdometry(self.geometry, config.encoders, rng)
         self._root_body = world.body_id(robot.root_link)
         root_joint = world.joint_id("root")
         self._root_qpos = self.model.jnt_qposadr[root_joint]

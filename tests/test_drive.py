@@ -43,9 +43,10 @@ def test_wheel_odometry_drift_under_one_percent_on_figure8():
 
 
 def test_encoder_noise_and_slip_make_odometry_worse():
-    from duckiesim.config import EncoderConfig, SimulationConfig
+    from duckiesim.config import SimulationConfig
+    from duckiesim.drive import EncoderNoise
 
-    noisy = RunConfig(duration=20.0, simulation=SimulationConfig(encoders=EncoderConfig(0.01, 0.01)))
+    noisy = RunConfig(duration=20.0, simulation=SimulationConfig(encoders=EncoderNoise(0.01, 0.01)))
     clean_setup, noisy_setup = prepare(RunConfig(duration=20.0)), prepare(noisy)
     clean_log, _, _ = execute(clean_setup, progress=False)
     noisy_log, _, _ = execute(noisy_setup, progress=False)

@@ -20,7 +20,6 @@ import numpy as np
 from scipy.stats import chi2
 
 from duckiesim import se2
-from duckiesim.errors import ConfigError
 from duckiesim.localization.settings import MotionNoise  # noqa: F401  (the motion model's noise)
 
 YAW = 2
