@@ -38,10 +38,13 @@ The pieces, and where each follows amcl (nav2_amcl, itself the Player/ROS 1 amcl
   global_localization service. Given a pose: max_particles from a Gaussian with initial_cov.
 - Estimate: as amcl, the weighted mean of the heaviest cluster, clusters being the connected
   groups of occupied histogram cells (26-neighbourhood; unlike pf_kdtree, yaw cells wrap around
-  at +-pi so that a cloud there is not cut in two). The cluster is found at each update; between
-  updates the same particles, moved by the odometry, give the mean and covariance. Yaw is the
-  circular mean, the covariance the full 3 x 3 one of the cluster (amcl: xy block and
-  -2 log R for yaw, no cross terms) plus a small floor, so it is always positive definite.
+  at +-pi so that a cloud there is not cut in two). Yaw is the circular mean. The cluster is
+  found at each update; between updates the pose is, as amcl's map->odom transform makes it,
+  the last update's pose composed with the odometry since (the mean of the moving cloud would
+  fall behind: particles spread in heading advance less, on average, than the robot). The
+  covariance is the full 3 x 3 one of the cluster's particles as they are (amcl: the xy block
+  and -2 log R for yaw, no cross terms), so it grows between updates, plus a small floor that
+  keeps it positive definite.
 - Health (duckiesim's, amcl has none): "lost" when the best cluster holds less than
   lost_max_cluster_weight of the weight, or spreads more than lost_min_position_stddev_m (major
   axis) or lost_min_yaw_stddev_rad, or more than lost_min_injection of the particles is being
@@ -62,12 +65,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from duckiesim import se2
+from duckiesim.errors import ConfigError
 from duckiesim.localization.base import (
     Drawables, Estimate, Localizer, LocalizerContext, Measurement)
 from duckiesim.localization.settings import AmclConfig
 
 _MIN_BEARING_TRANS = 0.01  # m: below this nav2 takes rot1 = 0 (no bearing between near poses)
-_ABSURD_M = 1e6  # particles this far from the map's origin: the odometry is garbage, skip it
+_ABSURD_M = 1e6  # m: odometry jumping this far, or particles this far out, is garbage: skipped
 # half of the 26 neighbours of a histogram cell (the graph is undirected: the other half is implied)
 _OFFSETS = np.array([(dx, dy, da) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for da in (-1, 0, 1)
                      if (dx, dy, da) > (0, 0, 0)], dtype=np.int64)
@@ -206,8 +210,7 @@ class AmclLocalizer(Localizer):
                                        self._free_rows[pick] + jitter[:, 1]]) * self.grid.resolution
         poses = np.empty((count, 3))
         poses[:, :2] = se2.transform_points(self.grid.origin, grid_points)
-        poses[:, 2] = se2.wrap_angle(self.rng.uniform(-np.pi, np.pi, size=count)
-                                     + self.grid.origin[2])
+        poses[:, 2] = self.rng.uniform(-np.pi, np.pi, size=count)
         return poses
 
     # -- the interface ----------------------------------------------------------------------------
@@ -219,10 +222,11 @@ class AmclLocalizer(Localizer):
             particles = self._random_poses(n)
         else:
             mean = np.asarray(initial_map_T_base, dtype=float)
+            if mean.shape != (3,) or not np.all(np.isfinite(mean)):
+                raise ConfigError(f"amcl: the initial pose must be three finite numbers, got {mean}")
             stddev = np.sqrt([c.initial_cov_xx, c.initial_cov_yy, c.initial_cov_aa])
             particles = mean + self.rng.standard_normal((n, 3)) * stddev
             particles[:, 2] = se2.wrap_angle(particles[:, 2])
-        self.global_start = initial_map_T_base is None
         self.particles = particles
         self.weights = np.full(n, 1.0 / n)
         self._injected_mask = np.zeros(n, dtype=bool)
@@ -275,7 +279,12 @@ class AmclLocalizer(Localizer):
     # -- estimate ---------------------------------------------------------------------------------
 
     def estimate(self) -> Estimate:
-        mean, cov, share = self._cluster_statistics()
+        cluster_mean, cov, share = self._cluster_statistics()
+        if self._reported is None or self._odom_anchor is None or self._odom_last is None:
+            self._reported = cluster_mean  # at an update (or a reset): the cluster's mean
+            mean = cluster_mean
+        else:  # between updates, as amcl's map->odom: the last update's pose plus the odometry
+            mean = se2.compose(self._reported, se2.between(self._odom_anchor, self._odom_last))
         neff = 1.0 / float(np.sum(self.weights**2))
         count = len(self.particles)
         ratio = self._w_fast / self._w_slow if self._w_slow > 0 else 1.0
@@ -316,6 +325,7 @@ class AmclLocalizer(Localizer):
 
     def _anchor(self, odom) -> None:
         """Start a new update interval: the particles as they are, at this odometry reading."""
+        self._reported = None
         self._anchors = self.particles.copy()
         self._normals = self.rng.standard_normal(self.particles.shape)
         self._odom_anchor = None if odom is None else np.array(odom, dtype=float)
@@ -327,10 +337,13 @@ class AmclLocalizer(Localizer):
             return False
         if self._odom_anchor is None:  # no usable odometry yet: this reading is where we start
             self._odom_anchor = odom.copy()
+        if np.abs(odom[:2] - self._odom_anchor[:2]).max() >= _ABSURD_M:
+            self.motion_skipped += 1
+            return False
         motion = motion_parameters(self._odom_anchor, odom)
         particles = sample_motion(self._anchors, motion,
                                   motion_stddevs(*motion, self.config), self._normals)
-        if not (np.all(np.isfinite(particles)) and np.abs(particles[:, :2]).max() < _ABSURD_M):
+        if not np.all(np.isfinite(particles)) or np.abs(particles[:, :2]).max() >= _ABSURD_M:
             self.motion_skipped += 1
             return False
         self.particles = particles
@@ -408,9 +421,17 @@ class AmclLocalizer(Localizer):
         survivors = ~self._injected_mask
         if not survivors.any():
             survivors = np.ones_like(survivors)
+        # The mean likelihood (amcl: of all particles; here of those not just injected), and its
+        # running averages (Probabilistic Robotics p. 258; zero means "not started", as amcl's)
         w_avg = float(np.sum(weights[survivors]) / np.sum(prior[survivors]))
-        self._w_slow = w_avg if self._w_slow == 0.0 else self._w_slow + c.recovery_alpha_slow * (w_avg - self._w_slow)
-        self._w_fast = w_avg if self._w_fast == 0.0 else self._w_fast + c.recovery_alpha_fast * (w_avg - self._w_fast)
+        if self._w_slow == 0.0:
+            self._w_slow = w_avg
+        else:
+            self._w_slow += c.recovery_alpha_slow * (w_avg - self._w_slow)
+        if self._w_fast == 0.0:
+            self._w_fast = w_avg
+        else:
+            self._w_fast += c.recovery_alpha_fast * (w_avg - self._w_fast)
         self.weights = weights / total
         self._updates_since_resample += 1
         if self._updates_since_resample >= c.resample_interval:
@@ -441,14 +462,15 @@ class AmclLocalizer(Localizer):
         m = c.max_particles
         # The candidate draw that fixes the count: what amcl's sampling loop would produce.
         random_slot = self.rng.random(m) < w_diff
-        candidates = np.empty((m, 3))
-        candidates[~random_slot] = self.particles[
-            self.rng.permutation(systematic_indices(self.weights, m, self.rng))[:int((~random_slot).sum())]]
         n_random = int(random_slot.sum())
+        drawn = self.rng.permutation(systematic_indices(self.weights, m, self.rng))[:m - n_random]
+        candidates = np.empty((m, 3))
+        candidates[~random_slot] = self.particles[drawn]
         if n_random:
             candidates[random_slot] = self._random_poses(n_random)
         keys = self._bin_keys(candidates)
-        low, span = keys[:, :2].min(axis=0), np.ptp(keys[:, :2], axis=0)
+        low = keys[:, :2].min(axis=0)
+        span = keys[:, :2].max(axis=0) - low
         _, first = np.unique(self._codes(keys, low, span), return_index=True)
         new_cell = np.zeros(m, dtype=bool)
         new_cell[first] = True
@@ -471,7 +493,8 @@ class AmclLocalizer(Localizer):
     def _cluster(self) -> None:
         """Best cluster of the histogram cells (26-connected, yaw wrapping): its members."""
         keys = self._bin_keys(self.particles)
-        low, span = keys[:, :2].min(axis=0), np.ptp(keys[:, :2], axis=0)
+        low = keys[:, :2].min(axis=0)
+        span = keys[:, :2].max(axis=0) - low
         yaw_bins = self._yaw_bins
         used_yaw = np.zeros(yaw_bins, dtype=bool)
         used_yaw[keys[:, 2]] = True
