@@ -31,7 +31,7 @@ def write_report(path: Path, setup, log) -> None:
             ax_map.add_patch(plt.Polygon(obstacle.polygon(), color="0.55"))
         else:
             ax_map.add_patch(plt.Circle(obstacle.center_xy, obstacle.half_size_xy[0], color="0.55"))
-    map_points = getattr(setup.localizer, "map_points", None)
+    map_points = setup.localizer.drawables().map_points if setup.localizer is not None else None
     if map_points is not None:
         ax_map.plot(map_points[:, 0], map_points[:, 1], ",", color="tab:blue", alpha=0.5)
     ax_map.plot(true[:, 0], true[:, 1], "-", color="tab:green", lw=1.5, label="true")
@@ -41,7 +41,7 @@ def write_report(path: Path, setup, log) -> None:
         ax_map.plot(estimate[:, 0], estimate[:, 1], "-", color="tab:red", lw=1, label="estimate")
     ax_map.plot(*true[0, :2], "o", color="tab:green")
     ax_map.set_aspect("equal")
-    ax_map.set_title(f"{setup.world.name}: {setup.config.trajectory}, localizer {setup.config.localizer}, "
+    ax_map.set_title(f"{setup.world.name}: {setup.config.trajectory}, localizer {setup.localizer_name}, "
                      f"seed {setup.config.seed}")
     ax_map.set_xlabel("x [m]")
     ax_map.set_ylabel("y [m]")

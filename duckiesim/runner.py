@@ -7,6 +7,7 @@ whole at the end (or at an interrupt, for the part that ran).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,11 +17,11 @@ import numpy as np
 from duckiesim import config as configuration
 from duckiesim import outputs, se2, tum
 from duckiesim.config import RunConfig
-from duckiesim.errors import ConfigError
+from duckiesim.errors import ConfigError, DuckiesimError
 from duckiesim.events import KidnapEvent, events_from_config
 from duckiesim.localization import registry
-from duckiesim.localization.base import (Drawables, LocalizationMap, Localizer, LocalizerContext, Measurement,
-                                         SensorDescription)
+from duckiesim.localization.base import (HEALTH_STATES, Drawables, Estimate, LocalizationMap, Localizer,
+                                         LocalizerContext, Measurement, SensorDescription)
 from duckiesim.map_source import resolve_localization_map
 from duckiesim.metrics import cpu_metrics, health_metrics, kidnap_metrics, relative_drift, trajectory_metrics
 from duckiesim.robot import RobotDescription, load_robot
@@ -83,6 +84,7 @@ class Setup:
     localizer_name: str
     localization_map: LocalizationMap | None
     events: list = field(default_factory=list)
+    faults: LocalizerFaults = field(default_factory=lambda: LocalizerFaults())
 
     def odometry_in_map(self, log: "RunLog") -> np.ndarray:
         """(N, 3) odometry in the map frame, anchored at the true start like a ROS odom frame
@@ -127,7 +129,58 @@ def build_localizer(config: RunConfig, robot: RobotDescription, world: World, se
     context = LocalizerContext(sensor=sensor, map=localization_map, initial_map_T_base=_initial_pose(config, world),
                                initial_odom_T_base=np.zeros(3), settings=_settings_for(config, factory),
                                rng=rng.spawn(1)[0], name=name)
-    return factory(context), name, localization_map
+    try:
+        built = factory(context)
+    except DuckiesimError:
+        raise
+    except Exception as error:  # noqa: BLE001  (a plug-in that cannot start is the user's to fix: one line)
+        raise ConfigError(f"localizer {name!r} could not be built: {_one_line(error)}") from None
+    return built, name, localization_map
+
+
+def _one_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+
+
+class LocalizerFaults:
+    """A localizer step that raises or returns something malformed costs that scan its estimate
+    (the last one is held, "lost"), is counted and reported; the run goes on."""
+
+    def __init__(self):
+        self.count = 0
+        self.first = None
+        self._last = None
+
+    def step(self, localizer, measurement: Measurement) -> Estimate:
+        try:
+            estimate = localizer.step(measurement)
+            _check_estimate(estimate)
+        except Exception as error:  # noqa: BLE001
+            self.count += 1
+            if self.first is None:
+                self.first = f"at {measurement.stamp:.3f} s: {_one_line(error)}"
+                logging.getLogger(__name__).warning("localizer fault %s (counted; the run goes on)", self.first)
+            if self._last is None:
+                return Estimate(np.zeros(3), np.diag([1e6, 1e6, np.pi ** 2]), False, "lost")
+            return Estimate(self._last.map_T_base, self._last.covariance, False, "lost")
+        self._last = estimate
+        return estimate
+
+    def metrics(self) -> dict:
+        return {"localizer_faults": self.count, "localizer_first_fault": self.first}
+
+
+def _check_estimate(estimate) -> None:
+    if not isinstance(estimate, Estimate):
+        raise TypeError(f"step returned {type(estimate).__name__}, not an Estimate")
+    pose, covariance = np.asarray(estimate.map_T_base, dtype=float), np.asarray(estimate.covariance, dtype=float)
+    if pose.shape != (3,) or covariance.shape != (3, 3):
+        raise ValueError(f"estimate shapes {pose.shape} and {covariance.shape}, not (3,) and (3, 3)")
+    if not (np.isfinite(pose).all() and np.isfinite(covariance).all()):
+        raise ValueError("estimate is not finite")
+    if estimate.health not in HEALTH_STATES:
+        raise ValueError(f"health {estimate.health!r} is not one of {', '.join(HEALTH_STATES)}")
 
 
 def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:
@@ -160,6 +213,9 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     return Setup(config, robot, world, simulation, driver, sensor, built, name, localization_map, events)
 
 
+NOTHING_TO_DRAW = Drawables()
+
+
 def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtime: bool = False,
             on_step=None) -> tuple[RunLog, bool, float]:
     """The loop: fire due events, drive, step to the next scan, localize, log. Returns (log,
@@ -172,7 +228,7 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
     log = RunLog()
     period = setup.robot.laser.period
     total_scans = int(round(config.duration / period))
-    viz.log_world(setup.world, setup.robot, localizer.drawables() if localizer is not None else Drawables())
+    viz.log_world(setup.world, setup.robot, localizer.drawables() if localizer is not None else NOTHING_TO_DRAW)
     pending = list(setup.events)
     interrupted = False
     wall_start = time.perf_counter()
@@ -193,12 +249,12 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
                 measurement = Measurement(stamp=frame.stamp, dt=frame.stamp - previous_stamp, ranges=frame.ranges,
                                           sensor=setup.sensor, odom_T_base=frame.odom_T_base, cmd_vel=(v, w))
                 began = time.process_time()
-                estimate = localizer.step(measurement)
+                estimate = setup.faults.step(localizer, measurement)
                 cpu_s = time.process_time() - began
             previous_stamp = frame.stamp
             map_T_base = frame.map_T_base
             log.append(frame, estimate, config.save_scans, cpu_s)  # all of a scan or none of it
-            drawables = localizer.drawables() if localizer is not None else Drawables()
+            drawables = localizer.drawables() if localizer is not None and viz.draws_localizer else NOTHING_TO_DRAW
             viz.log_step(index, frame, estimate, drawables)
             if on_step is not None:
                 on_step(index, frame, estimate)
@@ -237,6 +293,7 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         metrics.update(trajectory_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
                                           np.array(log.covariances), np.array(log.corrected)))
         metrics.update(setup.localizer.counters())
+        metrics.update(setup.faults.metrics())
         metrics.update(cpu_metrics(np.array(log.localizer_cpu_s), sim_seconds))
         stamps, true, estimates = np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates)
         metrics.update(health_metrics(stamps, true, estimates, np.array(log.health)))

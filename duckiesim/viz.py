@@ -35,6 +35,8 @@ _TRUTH, _ESTIMATE, _ODOMETRY = [40, 200, 40], [230, 60, 60], [150, 150, 150]
 
 
 class Viz(Protocol):
+    draws_localizer: bool  # False: the run loop need not ask the localizer for its drawables each scan
+
     def log_world(self, world, robot, drawables: Drawables) -> None: ...
 
     def log_step(self, index: int, frame, estimate, drawables: Drawables) -> None: ...
@@ -44,6 +46,8 @@ class Viz(Protocol):
 
 class NullViz:
     """The stand-in for headless runs."""
+
+    draws_localizer = False
 
     def log_world(self, world, robot, drawables: Drawables) -> None:
         pass
@@ -95,6 +99,8 @@ def _closed(points_xy: np.ndarray) -> np.ndarray:
 
 
 class RerunViz:
+    draws_localizer = True
+
     def __init__(self, rrd_path: Path | None = None, spawn: bool = False, application_id: str = "duckiesim"):
         import rerun as rr
 

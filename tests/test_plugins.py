@@ -144,3 +144,41 @@ def test_the_measurement_carries_no_ground_truth():
     for field in dataclasses.fields(context):
         module = type(getattr(context, field.name)).__module__
         assert not module.startswith(("mujoco", "duckiesim.sim", "duckiesim.world", "duckiesim.runner")), field.name
+
+
+class _Faulty(duckiesim.Localizer):
+    """Raises on every 10th scan and returns a malformed estimate on every 7th."""
+
+    def __init__(self, context):
+        self.pose, self.steps = np.asarray(context.initial_map_T_base, dtype=float), 0
+
+    def reset(self, initial_map_T_base):
+        pass
+
+    def step(self, measurement):
+        self.steps += 1
+        if self.steps % 10 == 0:
+            raise RuntimeError("my filter diverged")
+        if self.steps % 7 == 0:
+            return duckiesim.Estimate(np.full(3, np.nan), np.eye(3), False, "tracking")
+        return duckiesim.Estimate(self.pose.copy(), np.eye(3), True, "tracking")
+
+
+def test_a_faulty_localizer_is_counted_not_a_crash(tmp_path):
+    result = duckiesim.run(duckiesim.RunConfig(duration=1.0), tmp_path / "faulty", progress=False, localizer=_Faulty)
+    metrics = json.loads((tmp_path / "faulty" / "metrics.json").read_text())
+    # 40 scans: 4 raise (10, 20, 30, 40), 5 malformed (7, 14, 21, 28, 35)
+    assert metrics["localizer_faults"] == 9 and metrics["localizer_first_fault"] == "at 0.175 s: ValueError: estimate is not finite"
+    health = np.load(tmp_path / "faulty" / "estimate.npz")["health"]
+    assert list(health).count("lost") == 9 and len(health) == 40
+    assert np.isfinite(np.array(result.log.estimates)).all()
+
+
+def test_a_localizer_that_cannot_start_is_one_line(tmp_path, capsys, example_on_path):
+    # odometry alone refuses an unknown initial pose
+    code = main(["run", "--localizer", SPEC, "--initial-pose", "unknown", "--duration", "1",
+                 "--out", str(tmp_path / "x"), "--no-progress"])
+    assert code == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "could not be built: ValueError: odometry alone cannot start" in error[0]
+    assert not (tmp_path / "x").exists()
