@@ -27,8 +27,8 @@ SUMMARY_COLUMNS = ("ate_rmse_m", "ate_max_m", "yaw_rmse_deg", "nees_mean", "nees
 KIDNAP_COLUMNS = ("kidnap_error_before_m", "kidnap_error_peak_m", "kidnap_noticed_after_s",
                   "kidnap_recovered_after_s", "final_error_m", "localized_after_s", "tracking_while_wrong_max_s",
                   "relocalizations")
-CPU_COLUMNS = ("localizer_cpu_ms_median", "localizer_cpu_ms_p95", "localizer_cpu_s_per_sim_s", "particles_mean",
-               "peak_rss_mb")
+CPU_COLUMNS = ("localizer_cpu_ms_median", "localizer_cpu_ms_p95", "localizer_cpu_ms_per_correction_median",
+               "localizer_cpu_ms_per_correction_p95", "localizer_cpu_s_per_sim_s", "particles_mean", "peak_rss_mb")
 NEVER_COLUMNS = ("kidnap_noticed_after_s", "kidnap_recovered_after_s", "localized_after_s")
 
 

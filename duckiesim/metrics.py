@@ -163,12 +163,19 @@ def kidnap_metrics(stamps, true_poses, est_poses, health, kidnap_at: float) -> d
             "kidnap_recovered_after_s": recovered, "final_error_m": float(error[-1])}
 
 
-def cpu_metrics(step_cpu_s, sim_seconds: float) -> dict:
-    """CPU time of a localizer's steps: per update (median, p95, ms) and per simulated second
-    (the share of one core it needs to keep up with real time). Machine-dependent, like wall time."""
-    step_cpu_s = np.asarray(step_cpu_s, dtype=float)
+def cpu_metrics(step_cpu_s, corrected, sim_seconds: float) -> dict:
+    """CPU time of a localizer's steps (median, p95, ms), of its corrected steps alone (a particle
+    filter's sensor updates: what Beluga's benchmark calls the time per update), and per simulated
+    second (the share of one core it needs to keep up with real time). Machine-dependent, like
+    wall time."""
+    step_cpu_s, corrected = np.asarray(step_cpu_s, dtype=float), np.asarray(corrected, dtype=bool)
     if not len(step_cpu_s):
         return {}
-    return {"localizer_cpu_ms_median": float(1e3 * np.median(step_cpu_s)),
-            "localizer_cpu_ms_p95": float(1e3 * np.percentile(step_cpu_s, 95)),
-            "localizer_cpu_s_per_sim_s": float(step_cpu_s.sum() / sim_seconds) if sim_seconds > 0 else None}
+    figures = {"localizer_cpu_ms_median": float(1e3 * np.median(step_cpu_s)),
+               "localizer_cpu_ms_p95": float(1e3 * np.percentile(step_cpu_s, 95)),
+               "localizer_cpu_s_per_sim_s": float(step_cpu_s.sum() / sim_seconds) if sim_seconds > 0 else None,
+               "localizer_cpu_ms_per_correction_median": None, "localizer_cpu_ms_per_correction_p95": None}
+    if corrected.any():
+        figures["localizer_cpu_ms_per_correction_median"] = float(1e3 * np.median(step_cpu_s[corrected]))
+        figures["localizer_cpu_ms_per_correction_p95"] = float(1e3 * np.percentile(step_cpu_s[corrected], 95))
+    return figures

@@ -294,7 +294,7 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
                                           np.array(log.covariances), np.array(log.corrected)))
         metrics.update(setup.localizer.counters())
         metrics.update(setup.faults.metrics())
-        metrics.update(cpu_metrics(np.array(log.localizer_cpu_s), sim_seconds))
+        metrics.update(cpu_metrics(np.array(log.localizer_cpu_s), np.array(log.corrected), sim_seconds))
         stamps, true, estimates = np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates)
         metrics.update(health_metrics(stamps, true, estimates, np.array(log.health)))
         if config.kidnap is not None:

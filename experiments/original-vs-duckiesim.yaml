@@ -5,7 +5,8 @@ run:
   duration: 120.0
 seeds: [0, 1, 2, 3, 4]
 columns: [ate_rmse_m, ate_max_m, yaw_rmse_deg, nees_mean, nees_frac_below_chi2_99, corrections_applied,
-          corrections_rejected, localizer_cpu_ms_median, localizer_cpu_ms_p95, localizer_cpu_s_per_sim_s, realtime_factor]
+          corrections_rejected, localizer_cpu_ms_median, localizer_cpu_ms_per_correction_median,
+          localizer_cpu_ms_per_correction_p95, localizer_cpu_s_per_sim_s, realtime_factor]
 variants:
   - {name: ekf-icp-original, run: {localizer: ekf-icp-original}}
   - {name: ekf-icp, run: {localizer: ekf-icp}}

@@ -14,7 +14,8 @@ from duckiesim.robot import expand_xacro
 from duckiesim.tum import read_tum
 
 WALL_CLOCK_KEYS = {"wall_seconds", "realtime_factor", "localizer_cpu_ms_median", "localizer_cpu_ms_p95",
-                   "localizer_cpu_s_per_sim_s"}
+                   "localizer_cpu_s_per_sim_s", "localizer_cpu_ms_per_correction_median",
+                   "localizer_cpu_ms_per_correction_p95"}
 
 
 def _run(out, *extra):
