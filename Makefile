@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/duckiesim run --out out/demo --save-scans --rrd out/demo/run.rrd
+	$(BIN)/duckiesim run --out out/demo --overwrite --save-scans --rrd out/demo/run.rrd
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

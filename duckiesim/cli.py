@@ -11,10 +11,10 @@ import math
 import sys
 from pathlib import Path
 
+from duckiesim import interrupts
 from duckiesim.errors import DuckiesimError
 
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -113,6 +113,7 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="start pose told to the localizer (default: the true start; unknown: no prior)")
     run.add_argument("--save-scans", action="store_const", const=True, default=None, help="write scans.npz")
     run.add_argument("--out", default=None, help="folder for the result files")
+    run.add_argument("--overwrite", action="store_true", help="replace a previous run's results in --out")
     views = run.add_mutually_exclusive_group()
     views.add_argument("--rrd", default=None, help="write a rerun recording")
     views.add_argument("--spawn", action="store_true", help="stream to a rerun viewer")
@@ -203,7 +204,7 @@ def _cmd_run(args) -> int:
     try:
         result = run(config, Path(args.out) if args.out else None, viz,
                      progress=not (args.no_progress or config.teleop),
-                     driver=driver, realtime=config.teleop)
+                     driver=driver, realtime=config.teleop, overwrite=args.overwrite)
     finally:
         if driver is not None:
             driver.close()
@@ -211,7 +212,7 @@ def _cmd_run(args) -> int:
     if result.interrupted:
         where = f"; the files of the part that ran are in {result.out}" if result.out else ""
         print(f"duckiesim: interrupted at {result.metrics['sim_seconds']:.2f} s simulated{where}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return interrupts.exit_status()
     return 0
 
 
@@ -248,7 +249,7 @@ def _cmd_map(args) -> int:
           f"of a true surface, {figures['surface_covered'] * 100:.1f}% of the seen surface covered; front end "
           f"drift {100 * figures['front_end_end_drift_m']:.2f} cm at the end (max "
           f"{100 * figures['front_end_max_error_m']:.2f} cm); {figures['wall_seconds']:.1f} s wall", file=sys.stderr)
-    return EXIT_INTERRUPTED if figures["interrupted"] else 0
+    return interrupts.exit_status() if figures["interrupted"] else 0
 
 
 def _cmd_experiment(args) -> int:
@@ -271,7 +272,7 @@ def _cmd_experiment(args) -> int:
         if interrupted:
             print(f"duckiesim: interrupted; the finished runs' files are whole in {out / scenario.name}",
                   file=sys.stderr)
-            return EXIT_INTERRUPTED
+            return interrupts.exit_status()
     return 0
 
 
@@ -284,6 +285,8 @@ def _cmd_bench(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="duckiesim: %(message)s")
+    interrupts.reset()
+    interrupts.install()
     try:
         args = _build_parser().parse_args(argv)
         if args.verbose:
@@ -296,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("duckiesim: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return interrupts.exit_status()
 
 
 if __name__ == "__main__":

@@ -155,7 +155,7 @@ def summary_markdown(summary: dict) -> str:
 def _run_in_this_process(config: RunConfig, folder: Path) -> tuple[dict, bool]:
     from duckiesim.runner import run
 
-    result = run(config, folder, progress=False)
+    result = run(config, folder, progress=False, overwrite=True)  # the scenario's own folders
     return result.metrics, result.interrupted
 
 

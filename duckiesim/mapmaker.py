@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from duckiesim import config as configuration
-from duckiesim import outputs, se2, tum
+from duckiesim import interrupts, outputs, se2, tum
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError
 from duckiesim.maps import OccupancyGrid, grid_to_points, save_map, signed_distance
@@ -94,6 +94,13 @@ def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True,
     setup = prepare(run_config, driver)
     builder = _MapBuilder(setup, map_config)
     log, interrupted, wall = execute(setup, progress=progress, realtime=realtime, on_step=builder)
+    with interrupts.deferred() as stop:  # a signal now marks the map interrupted, and costs no file
+        figures = _finish(setup, builder, map_config, run_config, prefix, interrupted, wall, stop)
+    return figures
+
+
+def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: RunConfig, prefix: Path | None,
+            interrupted: bool, wall: float, stop: interrupts.Stop) -> dict:
     if not builder.stamps:
         raise ConfigError(f"map: the run ended before the first scan it would use "
                           f"(duration {run_config.duration:g} s)")
@@ -137,6 +144,8 @@ def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True,
         prefix = Path(prefix)
         save_map(grid, prefix)
         tum.write_tum(prefix.with_name(prefix.name + ".tum"), np.array(stamps), estimated)
-        outputs.write_json(prefix.with_name(prefix.name + ".json"), figures)
         outputs.write_yaml(prefix.with_name(prefix.name + ".config.yaml"), configuration.to_dict(run_config))
+    figures["interrupted"] = interrupted or stop.requested
+    if prefix is not None:
+        outputs.write_json(prefix.with_name(prefix.name + ".json"), figures)  # last: it says whether all is there
     return figures

@@ -5,6 +5,8 @@ An interrupted run therefore leaves either the previous file or the complete new
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import io
 import json
 import os
@@ -55,3 +57,37 @@ def write_npz(path: Path | str, **arrays) -> None:
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
     atomic_write_bytes(path, buffer.getvalue())
+
+
+LOCK_NAME = ".duckiesim.lock"
+
+
+@contextlib.contextmanager
+def claim_run_folder(folder: Path, result_files: tuple[str, ...], overwrite: bool = False):
+    """Hold ``folder`` for one run: no other duckiesim process may write there meanwhile (a lock
+    file, released and removed at the end), and a previous run's results are never mixed with this
+    one's: refused, or with ``overwrite`` removed first (other files in the folder are left alone)."""
+    from duckiesim.errors import ConfigError
+
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        handle = os.open(folder / LOCK_NAME, os.O_CREAT | os.O_RDWR, 0o644)
+    except OSError as error:
+        raise ConfigError(f"--out {folder}: cannot write there ({error.strerror})") from None
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ConfigError(f"--out {folder}: another duckiesim run is writing there") from None
+        previous = [name for name in result_files if (folder / name).exists()]
+        if previous and not overwrite:
+            raise ConfigError(f"--out {folder}: holds a previous run's results ({', '.join(previous)}); "
+                              "use --overwrite to replace them, or another folder")
+        for name in previous:
+            (folder / name).unlink()
+        yield folder
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(folder / LOCK_NAME)
+        os.close(handle)

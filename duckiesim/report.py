@@ -22,7 +22,7 @@ def write_report(path: Path, setup, log) -> None:
     stamps = np.array(log.stamps)
     true = np.array(log.map_T_base)
     odometry = setup.odometry_in_map(log)
-    has_estimate = bool(log.estimates)
+    has_estimate = log.has_estimates
     figure = plt.figure(figsize=(13, 7.5), dpi=100)
     grid = figure.add_gridspec(3, 2, width_ratios=[1.25, 1])
     ax_map = figure.add_subplot(grid[:, 0])

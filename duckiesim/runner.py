@@ -6,6 +6,7 @@ whole at the end (or at an interrupt, for the part that ran).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from duckiesim import config as configuration
-from duckiesim import outputs, se2, tum
+from duckiesim import interrupts, outputs, se2, tum
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError, DuckiesimError
 from duckiesim.events import KidnapEvent, events_from_config
@@ -31,34 +32,76 @@ from duckiesim.viz import NullViz, Viz
 from duckiesim.world import World, build_world
 
 
-@dataclass
-class RunLog:
-    """Per-scan arrays of one run, grown as it goes."""
+class _Column:
+    """A growing array, appended one row at a time into preallocated chunks: a scan costs its
+    bytes, not a Python object per value (an hour at 40 Hz is 144,000 scans)."""
 
-    stamps: list = field(default_factory=list)
-    map_T_base: list = field(default_factory=list)
-    odom_T_base: list = field(default_factory=list)
-    map_T_laser: list = field(default_factory=list)
-    ranges: list = field(default_factory=list)
-    estimates: list = field(default_factory=list)
-    covariances: list = field(default_factory=list)
-    corrected: list = field(default_factory=list)
-    health: list = field(default_factory=list)
-    localizer_cpu_s: list = field(default_factory=list)  # CPU seconds of each localizer step
+    CHUNK = 4096
+
+    def __init__(self, row_shape=(), dtype=float):
+        self.row_shape, self.dtype = tuple(row_shape), dtype
+        self._chunks: list[np.ndarray] = []
+        self._current = np.empty((self.CHUNK, *self.row_shape), dtype)
+        self._used = 0
+        self._cache = None
+
+    def append(self, row) -> None:
+        self._current[self._used] = row
+        self._used += 1
+        self._cache = None
+        if self._used == self.CHUNK:
+            self._chunks.append(self._current)
+            self._current = np.empty((self.CHUNK, *self.row_shape), self.dtype)
+            self._used = 0
+
+    def __len__(self) -> int:
+        return len(self._chunks) * self.CHUNK + self._used
+
+    def array(self) -> np.ndarray:
+        if self._cache is None:
+            self._cache = np.concatenate([*self._chunks, self._current[:self._used]])
+        return self._cache
+
+
+class RunLog:
+    """Per-scan records of one run. A scan's records are appended together (``append``); each
+    attribute reads as an array (N, ...)."""
+
+    def __init__(self, beams: int = 0):
+        self._columns = {"stamps": _Column(), "map_T_base": _Column((3,)), "odom_T_base": _Column((3,)),
+                         "map_T_laser": _Column((3,)), "ranges": _Column((beams,), np.float32),
+                         "estimates": _Column((3,)), "covariances": _Column((3, 3)), "corrected": _Column((), bool),
+                         "health": _Column((), np.uint8), "localizer_cpu_s": _Column()}
 
     def append(self, frame, estimate, save_scans: bool, cpu_s: float | None = None) -> None:
-        self.stamps.append(frame.stamp)
-        self.map_T_base.append(frame.map_T_base)
-        self.odom_T_base.append(frame.odom_T_base)
+        columns = self._columns
+        columns["stamps"].append(frame.stamp)
+        columns["map_T_base"].append(frame.map_T_base)
+        columns["odom_T_base"].append(frame.odom_T_base)
         if save_scans:
-            self.ranges.append(frame.ranges)
-            self.map_T_laser.append(frame.map_T_laser)
+            columns["ranges"].append(frame.ranges)
+            columns["map_T_laser"].append(frame.map_T_laser)
         if estimate is not None:
-            self.estimates.append(estimate.map_T_base)
-            self.covariances.append(estimate.covariance)
-            self.corrected.append(estimate.corrected)
-            self.health.append(estimate.health)
-            self.localizer_cpu_s.append(cpu_s)
+            columns["estimates"].append(estimate.map_T_base)
+            columns["covariances"].append(estimate.covariance)
+            columns["corrected"].append(bool(estimate.corrected))
+            columns["health"].append(HEALTH_STATES.index(estimate.health))
+            columns["localizer_cpu_s"].append(np.nan if cpu_s is None else cpu_s)
+
+    def __len__(self) -> int:
+        return len(self._columns["stamps"])
+
+    @property
+    def has_estimates(self) -> bool:
+        return len(self._columns["estimates"]) > 0
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        columns = self.__dict__.get("_columns", {})
+        if name not in columns:
+            raise AttributeError(name)
+        if name == "health":
+            return np.array(HEALTH_STATES)[columns["health"].array()]
+        return columns[name].array()
 
 
 @dataclass
@@ -225,7 +268,7 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
 
     viz = viz or NullViz()
     config, simulation, driver, localizer = setup.config, setup.simulation, setup.driver, setup.localizer
-    log = RunLog()
+    log = RunLog(setup.sensor.beams)
     period = setup.robot.laser.period
     total_scans = int(round(config.duration / period))
     viz.log_world(setup.world, setup.robot, localizer.drawables() if localizer is not None else NOTHING_TO_DRAW)
@@ -234,47 +277,52 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
     wall_start = time.perf_counter()
     bar = tqdm(total=total_scans, unit="scan", delay=2.0, disable=not progress, leave=False,
                desc=f"run {setup.world.name}")
-    try:
-        map_T_base = simulation.map_T_base()
-        previous_stamp = simulation.time
-        for index in range(total_scans):
-            while pending and pending[0].at <= simulation.time + period:
-                pending.pop(0).apply(simulation, driver)
-                map_T_base = simulation.map_T_base()
-            v, w = driver.command(simulation.time, map_T_base)
-            simulation.set_cmd_vel(v, w)
-            frame = simulation.advance_to_next_scan()
-            estimate = cpu_s = None
-            if localizer is not None:
-                measurement = Measurement(stamp=frame.stamp, dt=frame.stamp - previous_stamp, ranges=frame.ranges,
-                                          sensor=setup.sensor, odom_T_base=frame.odom_T_base, cmd_vel=(v, w))
-                began = time.process_time()
-                estimate = setup.faults.step(localizer, measurement)
-                cpu_s = time.process_time() - began
-            previous_stamp = frame.stamp
-            map_T_base = frame.map_T_base
-            log.append(frame, estimate, config.save_scans, cpu_s)  # all of a scan or none of it
-            drawables = localizer.drawables() if localizer is not None and viz.draws_localizer else NOTHING_TO_DRAW
-            viz.log_step(index, frame, estimate, drawables)
-            if on_step is not None:
-                on_step(index, frame, estimate)
-            bar.update()
-            if realtime:
-                delay = wall_start + frame.stamp - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-            if driver.finished and not driver.keep_running:
-                break
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        bar.close()
+    with interrupts.deferred() as stop:  # a signal stops the loop between scans
+        try:
+            map_T_base = simulation.map_T_base()
+            previous_stamp = simulation.time
+            for index in range(total_scans):
+                while pending and pending[0].at <= simulation.time + period:
+                    pending.pop(0).apply(simulation, driver)
+                    map_T_base = simulation.map_T_base()
+                v, w = driver.command(simulation.time, map_T_base)
+                simulation.set_cmd_vel(v, w)
+                frame = simulation.advance_to_next_scan()
+                estimate = cpu_s = None
+                if localizer is not None:
+                    measurement = Measurement(stamp=frame.stamp, dt=frame.stamp - previous_stamp, ranges=frame.ranges,
+                                              sensor=setup.sensor, odom_T_base=frame.odom_T_base, cmd_vel=(v, w))
+                    began = time.process_time()
+                    estimate = setup.faults.step(localizer, measurement)
+                    cpu_s = time.process_time() - began
+                previous_stamp = frame.stamp
+                map_T_base = frame.map_T_base
+                log.append(frame, estimate, config.save_scans, cpu_s)  # all of a scan or none of it
+                drawn = localizer is not None and viz.draws_localizer
+                drawables = localizer.drawables() if drawn else NOTHING_TO_DRAW
+                viz.log_step(index, frame, estimate, drawables)
+                if on_step is not None:
+                    on_step(index, frame, estimate)
+                bar.update()
+                if realtime:
+                    delay = wall_start + frame.stamp - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                if stop.requested:
+                    interrupted = True
+                    break
+                if driver.finished and not driver.keep_running:
+                    break
+        except KeyboardInterrupt:  # raised by code in the loop (a driver, a callback)
+            interrupted = True
+        finally:
+            bar.close()
     return log, interrupted, time.perf_counter() - wall_start
 
 
 def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
     config = setup.config
-    sim_seconds = float(log.stamps[-1]) if log.stamps else 0.0
+    sim_seconds = float(log.stamps[-1]) if len(log) else 0.0
     metrics = {
         "seed": config.seed,
         "world": setup.world.name,
@@ -284,17 +332,17 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         "wall_seconds": wall_seconds,
         "realtime_factor": sim_seconds / wall_seconds if wall_seconds > 0 else None,
     }
-    if log.stamps:
+    if len(log):
         true = np.array(log.map_T_base)
         odom_in_map = np.array(log.odom_T_base)
         drift = relative_drift(true, odom_in_map)
         metrics.update({f"odometry_{key}": value for key, value in drift.items()})
-    if log.estimates:
+    if log.has_estimates:
         metrics.update(trajectory_metrics(np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates),
                                           np.array(log.covariances), np.array(log.corrected)))
         metrics.update(setup.localizer.counters())
         metrics.update(setup.faults.metrics())
-        metrics.update(cpu_metrics(np.array(log.localizer_cpu_s), np.array(log.corrected), sim_seconds))
+        metrics.update(cpu_metrics(log.localizer_cpu_s, log.corrected, sim_seconds))
         stamps, true, estimates = np.array(log.stamps), np.array(log.map_T_base), np.array(log.estimates)
         metrics.update(health_metrics(stamps, true, estimates, np.array(log.health)))
         if config.kidnap is not None:
@@ -302,13 +350,15 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
     return metrics
 
 
-def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: bool = True) -> None:
-    """Every file of a run, each written whole."""
+def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: bool = True,
+                  stop: interrupts.Stop | None = None) -> None:
+    """Every file of a run, each written whole, metrics.json last: a signal during the writing
+    (``stop``) marks the run interrupted there, and no file is lost to it."""
     out.mkdir(parents=True, exist_ok=True)
     stamps = np.array(log.stamps, dtype=float)
     tum.write_tum(out / "groundtruth.tum", stamps, np.array(log.map_T_base).reshape(-1, 3))
     tum.write_tum(out / "odometry.tum", stamps, setup.odometry_in_map(log))
-    if log.estimates:
+    if log.has_estimates:
         tum.write_tum(out / "estimate.tum", stamps, np.array(log.estimates))
         outputs.write_npz(out / "estimate.npz", stamps=stamps, poses=np.array(log.estimates),
                           covariances=np.array(log.covariances), corrected=np.array(log.corrected, dtype=bool),
@@ -319,26 +369,40 @@ def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: b
                           angle_min=laser.angle_min, angle_increment=laser.angle_increment,
                           range_min=laser.range_min, range_max=laser.range_max,
                           laser_poses=np.array(log.map_T_laser).reshape(-1, 3))
-    outputs.write_json(out / "metrics.json", metrics)
     resolved = configuration.to_dict(setup.config)
     resolved["localizer"] = setup.localizer_name  # a localizer handed in from Python, by name
     outputs.write_yaml(out / "config.yaml", resolved)
-    if report and log.stamps:
+    if report and len(log):
         from duckiesim.report import write_report
 
         write_report(out / "report.png", setup, log)
+    if stop is not None and stop.requested:
+        metrics["interrupted"] = True
+    outputs.write_json(out / "metrics.json", metrics)
 
 
 def run(config: RunConfig, out: Path | None = None, viz: Viz | None = None, progress: bool = True,
-        driver: Driver | None = None, realtime: bool = False, localizer=None) -> RunResult:
+        driver: Driver | None = None, realtime: bool = False, localizer=None, overwrite: bool = False) -> RunResult:
     """One run. ``driver``: drive with this instead of ``config.trajectory``; ``localizer``: localize
-    with this object (or factory of a LocalizerContext) instead of ``config.localizer``."""
+    with this object (or factory of a LocalizerContext) instead of ``config.localizer``. ``out``
+    may not hold another run's results unless ``overwrite`` (which removes them first), and only
+    one run writes to it at a time."""
     setup = prepare(config, driver, localizer)
-    log, interrupted, wall_seconds = execute(setup, viz, progress, realtime)
-    metrics = summarize(setup, log, wall_seconds)
-    metrics["interrupted"] = interrupted
-    if viz is not None:
-        viz.close()
-    if out is not None:
-        write_outputs(setup, log, metrics, Path(out))
+    with contextlib.ExitStack() as stack:
+        if out is not None:
+            stack.enter_context(outputs.claim_run_folder(Path(out), RESULT_FILES, overwrite))
+        stop = stack.enter_context(interrupts.deferred())  # from the loop's end to the last file
+        log, interrupted, wall_seconds = execute(setup, viz, progress, realtime)
+        metrics = summarize(setup, log, wall_seconds)
+        metrics["interrupted"] = interrupted
+        if viz is not None:
+            viz.close()
+        if out is not None:
+            write_outputs(setup, log, metrics, Path(out), stop=stop)
+        interrupted = interrupted or stop.requested
+        metrics["interrupted"] = interrupted
     return RunResult(config, log, metrics, interrupted, Path(out) if out else None)
+
+
+RESULT_FILES = ("groundtruth.tum", "odometry.tum", "estimate.tum", "estimate.npz", "scans.npz", "metrics.json",
+                "config.yaml", "report.png")
