@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,15 +34,17 @@ from duckiesim.world import World, build_world
 
 
 class _Column:
-    """A growing array, appended one row at a time into preallocated chunks: a scan costs its
-    bytes, not a Python object per value (an hour at 40 Hz is 144,000 scans)."""
+    """A growing array, appended one row at a time into a preallocated chunk; full chunks go to an
+    anonymous temporary file, so a long run's memory stays flat (an hour at 40 Hz is 144,000
+    scans) and the arrays are read back once, at the end."""
 
     CHUNK = 4096
 
     def __init__(self, row_shape=(), dtype=float):
-        self.row_shape, self.dtype = tuple(row_shape), dtype
-        self._chunks: list[np.ndarray] = []
-        self._current = np.empty((self.CHUNK, *self.row_shape), dtype)
+        self.row_shape, self.dtype = tuple(row_shape), np.dtype(dtype)
+        self._spilled = 0  # rows in the file
+        self._file = None
+        self._current = np.empty((self.CHUNK, *self.row_shape), self.dtype)
         self._used = 0
         self._cache = None
 
@@ -50,16 +53,25 @@ class _Column:
         self._used += 1
         self._cache = None
         if self._used == self.CHUNK:
-            self._chunks.append(self._current)
-            self._current = np.empty((self.CHUNK, *self.row_shape), self.dtype)
+            if self._file is None:
+                self._file = tempfile.TemporaryFile(prefix="duckiesim-log-")
+            self._file.seek(0, 2)
+            self._file.write(self._current.tobytes())
+            self._spilled += self.CHUNK
             self._used = 0
 
     def __len__(self) -> int:
-        return len(self._chunks) * self.CHUNK + self._used
+        return self._spilled + self._used
 
     def array(self) -> np.ndarray:
         if self._cache is None:
-            self._cache = np.concatenate([*self._chunks, self._current[:self._used]])
+            parts = []
+            if self._file is not None:
+                self._file.seek(0)
+                parts.append(np.fromfile(self._file, self.dtype, self._spilled * max(1, int(np.prod(self.row_shape))))
+                             .reshape(self._spilled, *self.row_shape))
+            parts.append(self._current[:self._used])
+            self._cache = np.concatenate(parts)
         return self._cache
 
 

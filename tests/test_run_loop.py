@@ -97,3 +97,29 @@ def test_scripted_drivers_are_route_drivers():
     driver.close()
     assert not isinstance(ForwardThenQuit(), RouteDriver)
     _: Driver = ForwardThenQuit()  # the protocol a hand-written driver follows
+
+
+def test_the_log_keeps_every_record_across_chunks():
+    """Past a chunk the records live in a temporary file; read back, they are the ones appended."""
+    from types import SimpleNamespace
+
+    from duckiesim.localization.base import Estimate
+    from duckiesim.runner import RunLog, _Column
+
+    rng = np.random.default_rng(3)
+    count = 2 * _Column.CHUNK + 17
+    poses, covariances = rng.normal(size=(count, 3)), rng.normal(size=(count, 3, 3))
+    log = RunLog(beams=4)
+    for index in range(count):
+        frame = SimpleNamespace(stamp=0.025 * index, map_T_base=poses[index], odom_T_base=-poses[index],
+                                ranges=np.full(4, index, np.float32), map_T_laser=poses[index] + 1)
+        estimate = Estimate(poses[index] * 2, covariances[index], index % 2 == 0, ("tracking", "lost")[index % 2])
+        log.append(frame, estimate, save_scans=True, cpu_s=1e-3 * index)
+    assert len(log) == count
+    np.testing.assert_array_equal(log.map_T_base, poses)
+    np.testing.assert_array_equal(log.odom_T_base, -poses)
+    np.testing.assert_array_equal(log.estimates, poses * 2)
+    np.testing.assert_array_equal(log.covariances, covariances)
+    np.testing.assert_array_equal(log.ranges[:, 0], np.arange(count, dtype=np.float32))
+    assert list(log.health[:3]) == ["tracking", "lost", "tracking"] and log.corrected.sum() == (count + 1) // 2
+    np.testing.assert_allclose(log.stamps, 0.025 * np.arange(count))
