@@ -126,10 +126,13 @@ def bench_localizer(quick: bool) -> dict:
         figures.update({f"localize_{key}_us_median": float(np.median(step_us)),
                         f"localize_{key}_us_p95": float(np.percentile(step_us, 95)),
                         f"localize_{key}_cpu_s_per_sim_s": metrics["localizer_cpu_s_per_sim_s"],
+                        f"localize_{key}_cpu_ms_per_correction_median": metrics["localizer_cpu_ms_per_correction_median"],
                         f"localize_{key}_ate_rmse_m": metrics["ate_rmse_m"],
                         f"run_{key}_realtime_factor": duration / wall})
     figures["localize_us_median"] = figures["localize_ekf_icp_us_median"]  # the names bench.json had
     figures["localize_us_p95"] = figures["localize_ekf_icp_us_p95"]
+    figures["amcl_update_over_ekf_icp_update"] = (figures["localize_amcl_cpu_ms_per_correction_median"]
+                                                   / figures["localize_ekf_icp_cpu_ms_per_correction_median"])
     figures["amcl_over_ekf_icp_us_median"] = figures["localize_amcl_us_median"] / figures["localize_ekf_icp_us_median"]
     figures["amcl_over_ekf_icp_cpu_per_sim_s"] = (figures["localize_amcl_cpu_s_per_sim_s"]
                                                   / figures["localize_ekf_icp_cpu_s_per_sim_s"])
