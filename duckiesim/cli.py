@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -23,6 +24,7 @@ class _Parser(argparse.ArgumentParser):
         return super().parse_known_args(_glue_pose_values(words), namespace)
 
     def error(self, message: str):  # one line, no usage block: scripts parse it
+        message = re.sub(r"'([^']{60})[^']{20,}'", r"'\1...'", " ".join(message.split()))  # a huge value, cut
         command = self.prog.split(" ", 1)[1] if " " in self.prog else ""
         raise DuckiesimError(f"{command}: {message}" if command else message)
 
@@ -153,6 +155,10 @@ def _cmd_urdf(args) -> int:
     from duckiesim.robot import expand_xacro, parse_urdf
 
     path = Path(args.xacro) if args.xacro else resources.default_robot()
+    if args.output:
+        from duckiesim.paths import check_out_file
+
+        check_out_file(args.output, "-o")
     urdf = expand_xacro(path, dict(args.robot_args or []), {k: Path(v) for k, v in (args.packages or [])})
     parse_urdf(urdf, str(path))  # the same checks as a run, so a bad robot fails here too
     if args.output:
@@ -174,37 +180,42 @@ def _run_config(args, defaults: dict | None = None):
     data = configuration.load_yaml(Path(args.config)) if args.config else {}
     data = {**(defaults or {}), **data}
     base = configuration.from_dict(configuration.RunConfig, data, args.config or "defaults")
-    overrides = {}
+    overrides, names = {}, {}  # converted and checked as a file's values are, named by their option
     for key in RUN_OPTIONS:
         value = getattr(args, key, None)
         if value is not None:
-            overrides[key] = value
+            overrides[key], names[key] = value, "--" + key.replace("_", "-")
     mapping = {key: getattr(args, key) for key in ("resolution", "poses") if getattr(args, key, None) is not None}
     if mapping:
-        overrides["mapping"] = configuration.from_dict(type(base.mapping), {
-            **configuration.to_dict(base.mapping), **mapping}, "/".join(f"--{key}" for key in mapping))
+        overrides["mapping"], names["mapping"] = mapping, "/".join(f"--{key}" for key in mapping)
     if getattr(args, "robot_args", None):
-        overrides["robot_args"] = {**base.robot_args, **dict(args.robot_args)}
+        overrides["robot_args"], names["robot_args"] = {**base.robot_args, **dict(args.robot_args)}, "--arg"
     if getattr(args, "packages", None):
-        overrides["packages"] = {**base.packages, **dict(args.packages)}
-    return configuration.replace_nested(base, overrides)
+        overrides["packages"], names["packages"] = {**base.packages, **dict(args.packages)}, "--package"
+    return configuration.override(base, overrides, names)
 
 
 def _cmd_run(args) -> int:
-    from duckiesim.runner import run
+    from duckiesim import paths
+    from duckiesim.runner import prepare, run_setup
     from duckiesim.viz import RerunViz
 
     config = _run_config(args)
+    if args.out:  # every output checked, and the whole run built once, before any file is made
+        paths.check_out_dir(args.out, "--out")
+    if args.rrd:
+        paths.check_out_file(args.rrd, "--rrd")
     driver = None
     if config.teleop:
         from duckiesim.teleop import KeyboardTeleop
 
         driver = KeyboardTeleop()
-    viz = RerunViz(Path(args.rrd)) if args.rrd else RerunViz(spawn=True) if args.spawn else None
     try:
-        result = run(config, Path(args.out) if args.out else None, viz,
-                     progress=not (args.no_progress or config.teleop),
-                     driver=driver, realtime=config.teleop, overwrite=args.overwrite)
+        setup = prepare(config, driver)  # every fault found before the recording is opened
+        viz = RerunViz(Path(args.rrd)) if args.rrd else RerunViz(spawn=True) if args.spawn else None
+        result = run_setup(setup, Path(args.out) if args.out else None, viz,
+                           progress=not (args.no_progress or config.teleop), realtime=config.teleop,
+                           overwrite=args.overwrite)
     finally:
         if driver is not None:
             driver.close()
@@ -228,17 +239,28 @@ def _print_summary(result) -> None:
     if result.out:
         parts.append(f"results in {result.out}")
     print("; ".join(parts), file=sys.stderr)
+    if metrics.get("ended_early") and not result.interrupted:
+        print(f"duckiesim: note: the route ended after {metrics['sim_seconds']:.1f} s of the "
+              f"{metrics['requested_seconds']:g} s asked for (a looping route drives on: loop: true)", file=sys.stderr)
 
 
 def _cmd_map(args) -> int:
+    from duckiesim import paths, preflight
     from duckiesim.mapmaker import build_map
 
     config = _run_config(args, MAP_DEFAULTS)
+    paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml"), "--out")
     driver = None
     if config.teleop:
         from duckiesim.teleop import KeyboardTeleop
 
         driver = KeyboardTeleop()
+    try:
+        preflight.check_map(config, driver)
+    except BaseException:
+        if driver is not None:
+            driver.close()
+        raise
     try:
         figures = build_map(config, Path(args.out), progress=not (args.no_progress or config.teleop), driver=driver,
                             realtime=config.teleop)
@@ -262,8 +284,14 @@ def _cmd_experiment(args) -> int:
         return 0
     if args.name is None:
         raise DuckiesimError(f"experiment: name a scenario or 'all' (known: {', '.join(known)})")
+    from duckiesim.experiments import check_scenario
+    from duckiesim.paths import check_out_dir
+
     names = list(known) if args.name == "all" else [args.name]
-    scenarios = [load_scenario(name) for name in names]  # every file checked before any run
+    out = check_out_dir(args.out, "--out")
+    scenarios = [load_scenario(name) for name in names]  # every file checked before any run ...
+    for scenario in scenarios:  # ... and every run of every scenario built as it would start
+        check_scenario(scenario, out)
     out = Path(args.out)
     for scenario in scenarios:
         summary, interrupted = run_scenario(scenario, out, progress=not args.no_progress)
@@ -279,6 +307,10 @@ def _cmd_experiment(args) -> int:
 def _cmd_bench(args) -> int:
     from duckiesim.bench import run_bench
 
+    if args.json:
+        from duckiesim.paths import check_out_file
+
+        check_out_file(args.json, "--json")
     run_bench(Path(args.json) if args.json else None, quick=args.quick)
     return 0
 
@@ -302,5 +334,13 @@ def main(argv: list[str] | None = None) -> int:
         return interrupts.exit_status()
 
 
+def console_main() -> int:
+    """The `duckiesim` command: ``main``, then no signal can end the process while Python shuts
+    down (its files are whole and its status decided: a late Ctrl-C would only garble the exit)."""
+    status = main()
+    interrupts.ignore()
+    return status
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())

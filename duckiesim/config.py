@@ -7,15 +7,54 @@ its error. ``to_dict`` gives the fully resolved configuration that a run writes 
 from __future__ import annotations
 
 import dataclasses
+import math
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
+from duckiesim import limits, yamlio
 from duckiesim.drive import EncoderNoise
 from duckiesim.errors import ConfigError
+
+_REPR = reprlib.Repr()
+_REPR.maxstring, _REPR.maxother, _REPR.maxlist, _REPR.maxdict, _REPR.maxlevel = 60, 60, 4, 4, 2
+
+
+def show(value) -> str:
+    """A value for an error message: short, whatever the value (a huge or self-similar one too)."""
+    return _REPR.repr(value)
+
+
+def check_number(name: str, value, low: float | None = None, high: float | None = None, *,
+                 low_open: bool = False, unit: str = "") -> None:
+    """``value`` is a finite number within [low, high] (``low_open``: above low), else a ConfigError
+    that names ``name`` and the range."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    finite = number and math.isfinite(value)
+    below = finite and low is not None and (value <= low if low_open else value < low)
+    above = finite and high is not None and value > high
+    if finite and not below and not above:
+        return
+    if low is not None and high is not None:
+        rule = f"in ({low:g}, {high:g}]" if low_open else f"in [{low:g}, {high:g}]"
+    elif low is not None:
+        rule = f"> {low:g}" if low_open else f">= {low:g}"
+    elif high is not None:
+        rule = f"<= {high:g}"
+    else:
+        rule = "a finite number"
+    rule += f" {unit}" if unit else ""
+    shown = f"{value:g}" if finite else show(value)
+    raise ConfigError(f"{name} must be {rule}, not {shown}")
+
+
+def check_pose(name: str, pose) -> None:
+    """x, y (m) and yaw (rad), finite and within limits.MAX_COORDINATE_M of the map origin."""
+    for label, value in zip(("x", "y", "yaw"), pose):
+        check_number(f"{name} {label}", value, -limits.MAX_COORDINATE_M, limits.MAX_COORDINATE_M)
+
 
 @dataclass(frozen=True)
 class SimulationConfig:
@@ -36,10 +75,13 @@ class ExtraObstacle:
     yaw: float = 0.0
 
     def __post_init__(self):
+        if not self.name.strip():
+            raise ConfigError("obstacle: name must not be empty")
         if self.kind not in ("box", "cylinder"):
-            raise ConfigError(f"obstacle '{self.name}': kind must be box or cylinder, not {self.kind!r}")
-        if min(self.size) <= 0:
-            raise ConfigError(f"obstacle '{self.name}': size must be positive")
+            raise ConfigError(f"obstacle '{self.name}': kind must be box or cylinder, not {show(self.kind)}")
+        check_pose(f"obstacle '{self.name}':", (self.x, self.y, self.yaw))
+        for value in self.size:
+            check_number(f"obstacle '{self.name}': size", value, 0.0, 1000.0, low_open=True, unit="m")
 
 
 @dataclass(frozen=True)
@@ -58,6 +100,12 @@ class Kidnap:
     to: tuple[float, float, float] | None = None  # None: a random point of the path, ...
     min_distance_m: float = 2.0  # ... at least this far from where the robot is
 
+    def __post_init__(self):
+        check_number("at", self.at, 0.0, limits.MAX_DURATION_S, unit="s")
+        if self.to is not None:
+            check_pose("to", self.to)
+        check_number("min_distance_m", self.min_distance_m, 0.0, limits.MAX_COORDINATE_M, unit="m")
+
 
 from duckiesim.localization.settings import AmclConfig, LocalizerConfig  # noqa: E402
 from duckiesim.mapping import MappingConfig  # noqa: E402
@@ -73,7 +121,8 @@ class RunConfig:
     trajectory: str = "figure8"
     teleop: bool = False
     duration: float = 60.0
-    seed: int = 0
+    seed: int = field(default=0, metadata={"range": (0, limits.MAX_SEED),
+                                           "why": "numpy's generators take no negative seed"})
     start: tuple[float, float, float] | None = None
     random_start: bool = False  # start at a random point of the route (map-frame routes only)
     initial_pose: tuple[float, float, float] | str | None = None  # "unknown": no prior at all
@@ -89,24 +138,55 @@ class RunConfig:
     kidnap: Kidnap | None = None
 
     def __post_init__(self):
-        if self.duration <= 0:
-            raise ConfigError(f"duration must be positive, not {self.duration:g}")
+        check_number("duration", self.duration, 0.0, limits.MAX_DURATION_S, low_open=True,
+                     unit=f"s (at most {limits.MAX_DURATION_S / 86400:g} days of simulated time)")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= limits.MAX_SEED:
+            raise ConfigError(f"seed must be an integer in [0, 2**64 - 1] (numpy's generators take no "
+                              f"negative seeds), not {show(self.seed)}")
+        for name, what in (("world", "a shipped world (default, corridor, office), an MJCF file or a map yaml"),
+                           ("trajectory", "square, figure8, a route of the world or a waypoint file"),
+                           ("localizer", "a localizer or none")):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name).strip():
+                raise ConfigError(f"{name} must name {what}, not {show(getattr(self, name))}")
+        for name in ("robot", "map"):
+            if getattr(self, name) is not None and not str(getattr(self, name)).strip():
+                raise ConfigError(f"{name} must name a file, not {show(getattr(self, name))}")
         from duckiesim.localization import registry
 
         object.__setattr__(self, "localizer", registry.check(self.localizer))  # an alias: its name
+        if isinstance(self.localizer_options, dict) and self.localizer_options \
+                and self.localizer != registry.NONE and self.localizer not in registry.BUILTIN:
+            options_type = getattr(registry.factory(self.localizer), "Config", None)
+            if dataclasses.is_dataclass(options_type):  # checked here, where the file is known
+                from_dict(options_type, self.localizer_options, "localizer_options")
         if isinstance(self.initial_pose, str) and self.initial_pose != "unknown":
-            raise ConfigError(f"initial_pose must be X,Y,YAW or 'unknown', not {self.initial_pose!r}")
+            raise ConfigError(f"initial_pose must be X,Y,YAW or 'unknown', not {show(self.initial_pose)}")
+        if self.start is not None:
+            check_pose("start", self.start)
+        if self.initial_pose is not None and not isinstance(self.initial_pose, str):
+            check_pose("initial_pose", self.initial_pose)
         if self.random_start and self.start is not None:
             raise ConfigError("give either start or random_start, not both")
-        if self.simulation.wheel_acceleration <= 0:
-            raise ConfigError("simulation.wheel_acceleration must be positive")
-        if not 0 < self.simulation.max_timestep <= 0.1:
-            raise ConfigError("simulation.max_timestep must be in (0, 0.1] s")
-        if self.simulation.encoders.noise_stddev_per_rad < 0:
-            raise ConfigError("simulation.encoders.noise_stddev_per_rad must not be negative")
+        check_number("simulation.wheel_acceleration", self.simulation.wheel_acceleration, 0.0, 1e6,
+                     low_open=True, unit="rad/s^2")
+        check_number("simulation.max_timestep", self.simulation.max_timestep, 1e-5, 0.1, unit="s")
+        if self.kidnap is not None and not self.kidnap.at < self.duration:
+            raise ConfigError(f"kidnap.at {self.kidnap.at:g} s is not within the run's duration "
+                              f"{self.duration:g} s: the kidnap would never happen")
 
 
-def _convert(value, annotation, where: str):
+INT_RANGE = (-10**9, 10**9)  # any integer setting but the seed (declared with metadata "range")
+
+
+def _int_text(value: int) -> str:
+    return "2**64 - 1" if value == 2**64 - 1 else f"{value:,}"
+
+
+def _convert(value, annotation, where: str, metadata=None):
+    """``value`` (from YAML or the command line) as ``annotation``; numbers must be finite (a
+    field whose metadata has ``allow_nonfinite`` may hold inf/nan) and integers within
+    ``INT_RANGE`` (or the field's metadata ``range``)."""
+    metadata = metadata or {}
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if origin in (typing.Union, types.UnionType):
@@ -115,7 +195,7 @@ def _convert(value, annotation, where: str):
         errors = []
         for option in (a for a in args if a is not type(None)):
             try:
-                return _convert(value, option, where)
+                return _convert(value, option, where, metadata)
             except ConfigError as error:
                 errors.append(str(error))
         raise ConfigError(errors[0])
@@ -123,33 +203,53 @@ def _convert(value, annotation, where: str):
         return from_dict(annotation, value, where)
     if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return tuple(_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+            raise ConfigError(f"{where}: expected a list, got {show(value)}")
+        return tuple(_convert(v, args[0], f"{where}[{i}]", metadata) for i, v in enumerate(value))
     if origin is tuple:
         if not isinstance(value, (list, tuple)) or len(value) != len(args):
-            raise ConfigError(f"{where}: expected {len(args)} values, got {value!r}")
-        return tuple(_convert(v, a, where) for v, a in zip(value, args))
+            raise ConfigError(f"{where}: expected {len(args)} values, got {show(value)}")
+        return tuple(_convert(v, a, f"{where}[{i}]", metadata) for i, (v, a) in enumerate(zip(value, args)))
     if origin is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+            raise ConfigError(f"{where}: expected a mapping, got {show(value)}")
+        for key in value:
+            if not isinstance(key, (str, int, float)) or isinstance(key, bool):
+                raise ConfigError(f"{where}: keys must be names, got {show(key)}")
         if args and args[1] is typing.Any:  # checked later by whoever reads it
             return {str(k): v for k, v in value.items()}
+        for key, item in value.items():
+            if not isinstance(item, (str, int, float, bool)):
+                raise ConfigError(f"{where}: {key}: expected a single value (text or a number), got {show(item)}")
         return {str(k): str(v) for k, v in value.items()}
     if annotation is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+            raise ConfigError(f"{where}: expected true or false, got {show(value)}")
         return value
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            raise ConfigError(f"{where}: expected an integer, got {show(value)}")
+        low, high = metadata.get("range", INT_RANGE)
+        if not low <= value <= high:
+            why = f" ({metadata['why']})" if "why" in metadata else ""
+            raise ConfigError(f"{where}: expected an integer in [{_int_text(low)}, {_int_text(high)}]{why}, "
+                              f"got {show(value)}")
         return value
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
+            raise ConfigError(f"{where}: expected a number, got {show(value)}")
+        try:
+            number = float(value)
+        except OverflowError:
+            raise ConfigError(f"{where}: expected a finite number, got an integer of "
+                              f"{len(str(abs(value)))} digits") from None
+        if not math.isfinite(number) and not metadata.get("allow_nonfinite"):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return number
     if annotation is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
+            raise ConfigError(f"{where}: expected a string, got {show(value)}")
+        return value
+    if annotation is typing.Any:
         return value
     raise TypeError(f"unsupported config annotation {annotation!r}")
 
@@ -161,26 +261,32 @@ def from_dict(cls, data, source: str):
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in data:
-        if key not in names:
-            raise ConfigError(f"{source}: unknown key '{key}' (known: {', '.join(sorted(names))})")
-    values = {key: _convert(value, hints[key], f"{source}: {key}") for key, value in data.items()}
+        if key not in fields:
+            raise ConfigError(f"{source}: unknown key {show(key)} (known: {', '.join(sorted(fields))})")
+    values = {key: _convert(value, hints[key], f"{source}: {key}", fields[key].metadata)
+              for key, value in data.items()}
     try:
         return cls(**values)
     except ConfigError as error:
         raise ConfigError(f"{source}: {error}") from None
+    except TypeError as error:  # a required field left out
+        raise ConfigError(f"{source}: {_missing(error)}") from None
+
+
+def _missing(error: TypeError) -> str:
+    text = str(error)
+    if "missing" in text and "argument" in text:
+        return "missing key " + text.split(":", 1)[-1].strip().replace("' and '", "' and key '")
+    return text
 
 
 def load_yaml(path: Path) -> dict:
-    if not path.is_file():
-        raise ConfigError(f"{path}: file not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise ConfigError(f"{path}: not valid YAML: {str(error).splitlines()[0]}") from None
+    """A YAML file of keys (config, scenario, waypoints), read within yamlio's limits."""
+    data = yamlio.load(path, ConfigError)
     if data is not None and not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level")
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return data or {}
 
 
@@ -197,6 +303,30 @@ def to_dict(config) -> dict:
         return value
 
     return plain(config)
+
+
+def override(config, values: dict, names: dict[str, str] | None = None):
+    """``config`` with untyped ``values`` (the command line's) converted and checked exactly as a
+    file's are; a nested dataclass takes a mapping of its keys. One value at a time, so that a
+    bad one is named by ``names[key]`` (its option) whatever check finds it."""
+    hints = typing.get_type_hints(type(config))
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    names = names or {}
+    for key, value in values.items():
+        where = names.get(key, key)
+        current = getattr(config, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            typed = from_dict(type(current), {**to_dict(current), **value}, where)
+        else:
+            typed = _convert(value, hints[key], where, fields[key].metadata)
+        try:
+            config = dataclasses.replace(config, **{key: typed})
+        except ConfigError as error:
+            message = str(error)
+            if message.startswith(f"{key} "):  # "duration must be ..." -> "--duration must be ..."
+                raise ConfigError(f"{where}{message[len(key):]}") from None
+            raise ConfigError(f"{where}: {message}") from None
+    return config
 
 
 def replace_nested(config, overrides: dict):

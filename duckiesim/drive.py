@@ -40,6 +40,14 @@ class EncoderNoise:
     noise_stddev_per_rad: float = 0.0  # wheel-angle noise, rad per sqrt(rad) turned
     slip: float = 0.0  # fractional radius error: left looks faster, right slower
 
+    def __post_init__(self):
+        from duckiesim.errors import ConfigError
+
+        for name, low, high in (("noise_stddev_per_rad", 0.0, 1.0), ("slip", -0.5, 0.5)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+                raise ConfigError(f"encoders.{name} must be in [{low:g}, {high:g}], not {value!r}")
+
 
 class WheelOdometry:
     """Integrates wheel encoder angles into ``odom_T_base``; odom starts at the first reading.

@@ -61,6 +61,13 @@ def deferred(stop: Stop | None = None):
             signal.signal(number, handler)
 
 
+def ignore() -> None:
+    """SIGINT and SIGTERM ignored from here on (a command that has finished its work)."""
+    if threading.current_thread() is threading.main_thread():
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, signal.SIG_IGN)
+
+
 def exit_status() -> int:
     """130 after Ctrl-C, 143 after SIGTERM."""
     return EXIT_SIGTERM if _state["last"] == signal.SIGTERM else EXIT_SIGINT

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from duckiesim import resources
+from duckiesim.limits import MAX_JSON_BYTES
 from duckiesim.localization.base import LocalizationMap
 from duckiesim.maps import load_map
 
@@ -43,7 +44,10 @@ def _map_figure(map_yaml: str, key: str, default):
     """A figure ``duckiesim map`` wrote beside a map (PREFIX.json), if there is one."""
     figures = Path(map_yaml).with_suffix(".json")
     try:
-        value = json.loads(figures.read_text()).get(key) if figures.is_file() else None
-    except (OSError, ValueError, AttributeError):
+        small = figures.is_file() and figures.stat().st_size <= MAX_JSON_BYTES
+        value = json.loads(figures.read_text()).get(key) if small else None
+    except (OSError, ValueError, AttributeError, RecursionError):  # not figures we wrote: none
         value = None
-    return float(value) if isinstance(value, (int, float)) and value >= 0 else default
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < 1.0:
+        return default  # a map's errors and its laser's noise are well under a metre
+    return float(value)

@@ -18,13 +18,14 @@ from scipy.spatial import cKDTree
 from duckiesim import config as configuration
 from duckiesim import interrupts, outputs, se2, tum
 from duckiesim.config import RunConfig
-from duckiesim.errors import ConfigError
+from duckiesim.errors import ConfigError, WorldError
+from duckiesim.limits import MAP_GRID_MARGIN_M, MAX_GRID_CELLS, MAX_MAP_RETURNS
 from duckiesim.maps import OccupancyGrid, grid_to_points, save_map, signed_distance
 from duckiesim.mapping import MappingConfig, OccupancyMapper, map_quality
 from duckiesim.runner import execute, prepare
 from duckiesim.scan import scan_to_points, shadow_filter
 from duckiesim.slam import ScanMatchingFrontEnd
-from duckiesim.world import obstacle_shapes
+from duckiesim.world import obstacle_bounds, obstacle_shapes
 
 # A true surface point counts as seen if a return that the grid takes (within the mapping range,
 # not grazing), placed with the true pose, lands this close to it. The figure with grazing returns
@@ -32,14 +33,62 @@ from duckiesim.world import obstacle_shapes
 SEEN_TOLERANCE_M = 0.03
 
 
-def _crop(grid: OccupancyGrid, margin_cells: int = 10) -> OccupancyGrid:
+def _crop(grid: OccupancyGrid, margin_cells: int = 10, lattice=None) -> OccupancyGrid:
+    """The grid cut to its known cells plus a margin. ``lattice`` (x0, y0, columns, rows): the
+    grid's cell (0, 0) is cell (rows, columns) of a lattice whose origin is (x0, y0)."""
     known = grid.occupancy != -1
     rows, cols = np.nonzero(known)
     r0, r1 = max(0, rows.min() - margin_cells), min(grid.height, rows.max() + margin_cells + 1)
     c0, c1 = max(0, cols.min() - margin_cells), min(grid.width, cols.max() + margin_cells + 1)
     x0, y0, yaw = grid.origin
+    dc = dr = 0
+    if lattice is not None:
+        x0, y0, dc, dr = lattice
     return OccupancyGrid(occupancy=grid.occupancy[r0:r1, c0:c1].copy(), resolution=grid.resolution,
-                         origin=(x0 + c0 * grid.resolution, y0 + r0 * grid.resolution, yaw))
+                         origin=(x0 + (dc + c0) * grid.resolution, y0 + (dr + r0) * grid.resolution, yaw))
+
+
+def grid_extent(setup, config: MappingConfig):
+    """The mapping grid: (lattice origin x0, y0; first column and row; columns, rows). It spans the
+    world's obstacles, the start and the route, plus limits.MAP_GRID_MARGIN_M (beams that leave it
+    are clipped: nothing to map out there), on the lattice of cells anchored range_max from the
+    start that maps have always used. Refused above limits.MAX_GRID_CELLS, before any work."""
+    start, resolution = setup.world.spawn_map_T_base, config.resolution
+    if not setup.world.obstacles:
+        raise WorldError(f"{setup.world.source}: no obstacle at the laser's height: nothing to map")
+    low, high = obstacle_bounds(setup.world.obstacles)
+    points = [low, high, start[:2]]
+    path = getattr(setup.driver, "path", None)
+    if path is not None and len(path):
+        points += [np.min(path, axis=0), np.max(path, axis=0)]
+    low = np.min(points, axis=0) - MAP_GRID_MARGIN_M
+    high = np.max(points, axis=0) + MAP_GRID_MARGIN_M
+    x0, y0 = start[0] - setup.robot.laser.range_max, start[1] - setup.robot.laser.range_max
+    first_col, first_row = (int(np.floor((low[0] - x0) / resolution)), int(np.floor((low[1] - y0) / resolution)))
+    cols = int(np.ceil((high[0] - x0) / resolution)) - first_col
+    rows = int(np.ceil((high[1] - y0) / resolution)) - first_row
+    if cols * rows > MAX_GRID_CELLS:
+        needed = np.sqrt((high[0] - low[0]) * (high[1] - low[1]) / MAX_GRID_CELLS)
+        if needed > 1.0:  # the coarsest grid a map may have
+            raise ConfigError(f"map: the world, its route and start span {high[0] - low[0]:.4g} x "
+                              f"{high[1] - low[1]:.4g} m, more than a map can cover ({MAX_GRID_CELLS:.3g} cells "
+                              f"of at most 1 m): keep the start and route near the world")
+        raise ConfigError(f"map: a {resolution:g} m grid over {high[0] - low[0]:.4g} x {high[1] - low[1]:.4g} m (the "
+                          f"world, its route and start, plus {MAP_GRID_MARGIN_M:g} m) has {cols * rows:.3g} cells, more "
+                          f"than {MAX_GRID_CELLS:.3g}: raise --resolution (mapping.resolution) to at least "
+                          f"{needed:.2g} m")
+    return x0, y0, first_col, first_row, cols, rows
+
+
+def check_returns(run_config: RunConfig, laser, config: MappingConfig) -> None:
+    """The returns kept to measure the map (32 bytes each) stay within limits.MAX_MAP_RETURNS."""
+    scans = np.ceil(run_config.duration * laser.update_rate / config.scan_stride)
+    returns = scans * laser.samples
+    if returns > MAX_MAP_RETURNS:
+        raise ConfigError(f"map: {run_config.duration:g} s of {laser.samples} beams at {laser.update_rate:g} Hz, "
+                          f"every {config.scan_stride} scans, keeps {returns:.3g} returns to measure the map "
+                          f"(~{returns * 32 / 1e9:.1f} GB), more than {MAX_MAP_RETURNS:.3g}: shorten --duration or "
+                          f"raise mapping.scan_stride")
 
 
 class _MapBuilder:
@@ -49,9 +98,11 @@ class _MapBuilder:
     def __init__(self, setup, config: MappingConfig):
         robot, start = setup.robot, setup.world.spawn_map_T_base
         self.config, self.laser, self.base_T_laser = config, robot.laser, robot.base_T_laser
-        reach = self.laser.range_max
-        self.mapper = OccupancyMapper(config.resolution, (start[0] - reach, start[1] - reach,
-                                                          start[0] + reach, start[1] + reach),
+        x0, y0, first_col, first_row, cols, rows = grid_extent(setup, config)
+        res = config.resolution
+        self.lattice = (x0, y0, first_col, first_row)
+        x_min, y_min = x0 + first_col * res, y0 + first_row * res
+        self.mapper = OccupancyMapper(res, (x_min, y_min, x_min + cols * res, y_min + rows * res),
                                       clearing_range=config.max_mapping_range)
         self.front_end = ScanMatchingFrontEnd(robot.base_T_laser, start, config.front_end)
         self.stamps, self.estimated, self.truth, self.hits, self.grazing_hits = [], [], [], [], []
@@ -92,6 +143,7 @@ def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True,
     map_config = run_config.mapping
     run_config = dataclasses.replace(run_config, localizer="none")
     setup = prepare(run_config, driver)
+    check_returns(run_config, setup.robot.laser, map_config)
     builder = _MapBuilder(setup, map_config)
     log, interrupted, wall = execute(setup, progress=progress, realtime=realtime, on_step=builder)
     with interrupts.deferred() as stop:  # a signal now marks the map interrupted, and costs no file
@@ -107,7 +159,7 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
     laser, mapper, front_end = setup.robot.laser, builder.mapper, builder.front_end
     stamps, hits, grazing_hits = builder.stamps, builder.hits, builder.grazing_hits
     grid_seconds, front_end_seconds = builder.grid_seconds, builder.front_end_seconds
-    grid = _crop(mapper.to_grid())
+    grid = _crop(mapper.to_grid(), lattice=builder.lattice)
     polygons, circles = obstacle_shapes(setup.world.obstacles)
     from duckiesim.maps import sample_surface_points
 

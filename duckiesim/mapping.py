@@ -32,6 +32,21 @@ class FrontEndConfig:
     normal_beams: int = 8  # normals from the returns this many beams either side (noise: 1 cm)
     normal_baseline_m: tuple[float, float] = (0.08, 0.5)  # ... if this far apart: one surface
 
+    def __post_init__(self):
+        for name, high in (("max_points_per_voxel", 10_000), ("max_iterations", 10_000), ("min_points", 10**6),
+                           ("normal_beams", 1000)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= high:
+                raise ConfigError(f"mapping.front_end.{name} must be an integer in [1, {high:,}], not {value!r}")
+        for name in ("voxel_size_m", "max_correspondence_m", "kernel_m2", "convergence", "scan_voxel_m",
+                     "keyframe_distance_m", "keyframe_angle_rad", "min_relative_information", *(
+                         f"normal_baseline_m[{i}]" for i in range(2))):
+            value = self.normal_baseline_m[int(name[-2])] if name.startswith("normal_baseline") else getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"mapping.front_end.{name} must be a positive number, not {value!r}")
+        if not self.normal_baseline_m[0] < self.normal_baseline_m[1]:
+            raise ConfigError("mapping.front_end.normal_baseline_m must be (shortest, longest) with shortest < longest")
+
 
 
 @dataclass(frozen=True)
@@ -56,8 +71,11 @@ class MappingConfig:
         if not (math.isfinite(self.shadow_min_angle_deg) and 0 <= self.shadow_min_angle_deg < 90):
             raise ConfigError(f"mapping.shadow_min_angle_deg must be in [0, 90), not {self.shadow_min_angle_deg!r}")
         for name in ("scan_stride", "beam_stride"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"mapping.{name} must be >= 1")
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1_000_000:
+                raise ConfigError(f"mapping.{name} must be an integer in [1, 1,000,000], not {value!r}")
+        if self.resolution > 1.0:
+            raise ConfigError(f"mapping.resolution must be at most 1 m, not {self.resolution!r}")
 
 
 

@@ -24,10 +24,9 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-import yaml
 from scipy import ndimage
 
-from duckiesim import se2
+from duckiesim import limits, se2, yamlio
 from duckiesim.errors import MapError
 from duckiesim.outputs import atomic_write_bytes
 
@@ -178,6 +177,11 @@ def load_map(yaml_path, *, require_occupied: bool = False) -> OccupancyGrid:
     if not isinstance(origin, (list, tuple)) or len(origin) != 3:
         raise MapError(f"{yaml_path}: 'origin' must be three numbers [x, y, yaw], got {origin!r}")
     origin = tuple(_number(v, yaml_path, "origin") for v in origin)
+    if not resolution >= 1e-4:
+        raise MapError(f"{yaml_path}: 'resolution' {resolution:g} m is below 0.1 mm")
+    if max(abs(origin[0]), abs(origin[1])) > limits.MAX_COORDINATE_M:
+        raise MapError(f"{yaml_path}: 'origin' must lie within {limits.MAX_COORDINATE_M:g} m of the map frame's "
+                       f"origin, not at {origin[0]:g}, {origin[1]:g}")
     occupied_thresh = _number(meta["occupied_thresh"], yaml_path, "occupied_thresh")
     free_thresh = _number(meta["free_thresh"], yaml_path, "free_thresh")
     if not 0.0 <= free_thresh < occupied_thresh <= 1.0:
@@ -192,9 +196,17 @@ def load_map(yaml_path, *, require_occupied: bool = False) -> OccupancyGrid:
     if mode not in MODES:
         raise MapError(f"{yaml_path}: unknown mode {mode!r} (expected trinary, scale or raw)")
 
+    if image_path.exists() and not image_path.is_file():
+        raise MapError(f"{yaml_path}: image {image_path} is not a regular file")
     if not image_path.is_file():
         raise MapError(f"{yaml_path}: image file {image_path} not found")
+    if image_path.stat().st_size > 4 * limits.MAX_GRID_CELLS + 2**20:
+        raise MapError(f"{image_path}: image file larger than {(4 * limits.MAX_GRID_CELLS) // 2**20} MB")
     shade, alpha = _read_image(image_path)
+    span = max(shade.shape) * resolution
+    if max(abs(origin[0]), abs(origin[1])) + span * math.sqrt(2.0) > limits.MAX_COORDINATE_M:
+        raise MapError(f"{yaml_path}: {shade.shape[1]} x {shade.shape[0]} cells of {resolution:g} m reach beyond "
+                       f"{limits.MAX_COORDINATE_M:g} m of the map frame's origin")
     occupancy = _decode(shade, alpha, mode, negate, occupied_thresh, free_thresh)
     grid = OccupancyGrid(
         occupancy=np.flipud(occupancy), resolution=resolution, origin=origin, negate=negate,
@@ -205,16 +217,7 @@ def load_map(yaml_path, *, require_occupied: bool = False) -> OccupancyGrid:
 
 
 def _read_yaml(path: Path) -> dict:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise MapError(f"{path}: map yaml not found") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise MapError(f"{path}: cannot read map yaml ({_one_line(error)})") from None
-    try:
-        meta = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        raise MapError(f"{path}: not valid YAML ({_one_line(error)})") from None
+    meta = yamlio.load(path, MapError, "map yaml")
     if not isinstance(meta, dict):
         raise MapError(f"{path}: map yaml must be a mapping of keys to values")
     return meta
@@ -265,6 +268,7 @@ def _parse_pgm(data: bytes, path: Path) -> np.ndarray:
     width, height, maxval = header
     if width == 0 or height == 0:
         raise MapError(f"{path}: PGM image is empty ({width} x {height})")
+    _check_pixels(width, height, path)
     if not 0 < maxval < 65536:
         raise MapError(f"{path}: PGM maxval must be 1..65535, got {maxval}")
     count = width * height
@@ -294,17 +298,32 @@ def _parse_pgm(data: bytes, path: Path) -> np.ndarray:
     return values.reshape(height, width).astype(np.float64) / maxval
 
 
+def _check_pixels(width: int, height: int, path: Path) -> None:
+    """Refuse an image above the cell budget before decoding it."""
+    if width * height > limits.MAX_GRID_CELLS:
+        raise MapError(f"{path}: {width} x {height} pixels, more than the {limits.MAX_GRID_CELLS:,} cells a map may "
+                       f"have (crop it, or save it at a coarser resolution)")
+
+
 def _read_with_pillow(data: bytes, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         from PIL import Image
     except ImportError:  # pragma: no cover - Pillow ships with the package
         raise MapError(f"{path}: reading non-PGM images needs Pillow") from None
+    import warnings
+
     try:
-        with Image.open(io.BytesIO(data)) as image:
-            image.load()
-            return _pillow_channels(image)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as image:
+                _check_pixels(*image.size, path)
+                image.load()
+                return _pillow_channels(image)
     except MapError:
         raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+        raise MapError(f"{path}: more pixels than the {limits.MAX_GRID_CELLS:,} cells a map may have (crop it, or "
+                       f"save it at a coarser resolution)") from None
     except Exception as error:  # Pillow raises many types for bad or truncated files
         raise MapError(f"{path}: not a readable image ({_one_line(error) or type(error).__name__})"
                        ) from None

@@ -11,7 +11,10 @@ import contextlib
 import functools
 import io
 import logging
+import math
 import re
+import signal
+import threading
 import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -20,7 +23,7 @@ from xml.parsers.expat import ExpatError
 
 import numpy as np
 
-from duckiesim import resources, se2
+from duckiesim import limits, resources, se2
 from duckiesim.errors import RobotDescriptionError
 from duckiesim.scan import LaserSpec
 
@@ -49,6 +52,7 @@ class RobotDescription:
     footprint_xy: np.ndarray = field(default=None, repr=False)  # (4, 2) chassis box corners in base
     max_wheel_torque: float = 20.0
     notices: tuple[str, ...] = ()
+    source: str = ""  # the file it was read from, for messages
 
     @property
     def base_T_laser(self) -> np.ndarray:
@@ -77,6 +81,32 @@ def _xacro_packages(packages: dict[str, Path]):
         substitution_args._eval_find = original
 
 
+@contextlib.contextmanager
+def _xacro_arguments(seen: set):
+    """Record the xacro arguments a description declares (<xacro:arg>) or reads ($(arg NAME)),
+    so that one it never heard of (a typo: ``--arg sample=100``) is an error, not ignored."""
+    import xacro
+    import xacro.substitution_args as substitution_args
+
+    check_attrs, eval_arg = xacro.check_attrs, substitution_args._eval_arg
+
+    def recording_check_attrs(tag, required, optional):
+        result = check_attrs(tag, required, optional)
+        if getattr(tag, "tagName", None) == "xacro:arg" and result:
+            seen.add(result[0])
+        return result
+
+    def recording_eval_arg(name, args):
+        seen.add(name)
+        return eval_arg(name, args)
+
+    xacro.check_attrs, substitution_args._eval_arg = recording_check_attrs, recording_eval_arg
+    try:
+        yield
+    finally:
+        xacro.check_attrs, substitution_args._eval_arg = check_attrs, eval_arg
+
+
 def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
                  packages: dict[str, Path] | None = None) -> str:
     """Expand a xacro (or plain URDF) file in-process and return the URDF text.
@@ -86,23 +116,49 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
     import xacro
 
     path = Path(path)
-    if not path.is_file():
-        raise RobotDescriptionError(f"{path}: robot description not found")
+    if not str(path).strip():
+        raise RobotDescriptionError("robot: empty file name")
+    from duckiesim.yamlio import read_text
+
+    read_text(path, RobotDescriptionError, "robot description", limits.MAX_XML_BYTES)  # size, UTF-8, not binary
+    for name, folder in (packages or {}).items():
+        if not Path(folder).is_dir():
+            raise RobotDescriptionError(f"package '{name}': folder {folder} not found (--package {name}=DIR)")
     packages = {**resources.default_packages(), **(packages or {})}
     mappings = {str(k): str(v) for k, v in (args or {}).items()}  # xacro writes into the dict
+    given, known_args = set(mappings), set()
     xacro.substitution_args_context["filename"] = str(path)
     try:
-        with _xacro_packages(packages), warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        with _xacro_packages(packages), warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()), \
+                _deadline(limits.XACRO_SECONDS), _xacro_arguments(known_args):
             warnings.simplefilter("ignore")
             document = xacro.process_file(str(path), mappings=mappings)
-        urdf = document.toprettyxml(indent="  ")
+            urdf = document.toprettyxml(indent="  ")
     except RobotDescriptionError:
         raise
+    except _Overtime:
+        raise RobotDescriptionError(f"{path}: xacro still expanding after {limits.XACRO_SECONDS:g} s "
+                                    f"(macros that multiply without end?)") from None
     except ExpatError as error:
         raise RobotDescriptionError(f"{path}: XML error: {error}") from None
+    except RecursionError:
+        raise RobotDescriptionError(f"{path}: xacro failed: includes or macros recurse without end") from None
+    except MemoryError:
+        raise RobotDescriptionError(f"{path}: xacro failed: out of memory (macros that multiply without end?)") \
+            from None
     except (OSError, xacro.XacroException, Exception) as error:  # xacro raises many kinds
-        message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        text = " ".join(str(error).split())
+        if "RecursionError" in text or "maximum recursion depth" in text:
+            message = "includes or macros recurse without end"
+        else:
+            message = text[:300] if text else type(error).__name__
         raise RobotDescriptionError(f"{path}: xacro failed: {message}") from None
+    if len(urdf) > limits.MAX_XML_BYTES:
+        raise RobotDescriptionError(f"{path}: expands to more than {limits.MAX_XML_BYTES // 2**20} MB of URDF")
+    unknown = sorted(given - known_args)
+    if unknown:
+        declared = f"it has: {', '.join(sorted(known_args))}" if known_args else "it has none"
+        raise RobotDescriptionError(f"{path}: no xacro argument '{unknown[0]}' ({declared})")
 
     def resolve(match: re.Match) -> str:
         package = match.group(1)
@@ -113,6 +169,31 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
     return _PACKAGE_URI.sub(resolve, urdf)
 
 
+class _Overtime(BaseException):  # not an Exception: xacro must not swallow it
+    pass
+
+
+@contextlib.contextmanager
+def _deadline(seconds: float):
+    """Raise _Overtime in this (main) thread after ``seconds`` of wall time: xacro is pure Python,
+    so a runaway expansion is stopped between two bytecodes. Elsewhere than the main thread (or
+    with a timer already set): no deadline."""
+    if threading.current_thread() is not threading.main_thread() or signal.getitimer(signal.ITIMER_REAL)[0] > 0:
+        yield
+        return
+
+    def expire(signum, frame):
+        raise _Overtime()
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 def load_robot(path: Path | str | None = None, args: dict[str, str] | None = None,
                packages: dict[str, Path] | None = None) -> RobotDescription:
     """Expand and read a robot description (default: the shipped mybot)."""
@@ -120,16 +201,29 @@ def load_robot(path: Path | str | None = None, args: dict[str, str] | None = Non
     return parse_urdf(expand_xacro(path, args, packages), source=str(path))
 
 
-def _float(element: ET.Element | None, tag: str, default: float | None, source: str) -> float:
-    node = element.find(tag) if element is not None else None
-    if node is None or node.text is None:
-        if default is None:
-            raise RobotDescriptionError(f"{source}: ray sensor lacks <{tag}>")
-        return default
+def _text_number(text: str | None, what: str, source: str) -> float:
+    """A finite number from an element's text or an attribute, or an error naming ``what``."""
     try:
-        return float(node.text.strip())
+        value = float((text or "").strip())
     except ValueError:
-        raise RobotDescriptionError(f"{source}: <{tag}> is not a number: {node.text.strip()!r}") from None
+        raise RobotDescriptionError(f"{source}: {what} is not a number: {(text or '').strip()[:60]!r}") from None
+    if not math.isfinite(value):
+        raise RobotDescriptionError(f"{source}: {what} must be finite, not {(text or '').strip()!r}")
+    return value
+
+
+def _float(element: ET.Element | None, tag: str, default: float | None, source: str, where: str = "ray sensor") -> float:
+    node = element.find(tag) if element is not None else None
+    if node is None or node.text is None or not node.text.strip():
+        if default is None:
+            raise RobotDescriptionError(f"{source}: {where} lacks <{tag}>")
+        return default
+    return _text_number(node.text, f"{where}: <{tag}>", source)
+
+
+def _in_range(value: float, low: float, high: float, what: str, source: str, hint: str = "") -> None:
+    if not low <= value <= high:
+        raise RobotDescriptionError(f"{source}: {what} {value:g} must be in [{low:g}, {high:g}]{hint}")
 
 
 def _laser_spec(root: ET.Element, source: str) -> LaserSpec:
@@ -140,45 +234,70 @@ def _laser_spec(root: ET.Element, source: str) -> LaserSpec:
             link = gazebo.get("reference")
             if not link:
                 raise RobotDescriptionError(f"{source}: ray sensor '{sensor.get('name')}' has no link reference")
+            where = f"ray sensor on '{link}'"
             ray = sensor.find("ray")
             if ray is None:
                 ray = sensor.find("lidar")
             if ray is None:
-                raise RobotDescriptionError(f"{source}: ray sensor on '{link}' has no <ray> block")
+                raise RobotDescriptionError(f"{source}: {where} has no <ray> block")
             horizontal = ray.find("scan/horizontal")
             range_block = ray.find("range")
             noise = ray.find("noise")
-            samples = int(_float(horizontal, "samples", None, source))
-            if samples < 1:
-                raise RobotDescriptionError(f"{source}: ray sensor on '{link}' has {samples} samples")
+            samples_value = _float(horizontal, "samples", None, source, where)
+            if samples_value != int(samples_value) or not 1 <= samples_value <= limits.MAX_LASER_SAMPLES:
+                raise RobotDescriptionError(f"{source}: {where}: <samples> must be a whole number in "
+                                            f"[1, {limits.MAX_LASER_SAMPLES:,}], not {samples_value:g}")
+            samples = int(samples_value)
             spec = LaserSpec(
                 samples=samples,
-                angle_min=_float(horizontal, "min_angle", None, source),
-                angle_max=_float(horizontal, "max_angle", None, source),
-                range_min=_float(range_block, "min", None, source),
-                range_max=_float(range_block, "max", None, source),
-                range_resolution=_float(range_block, "resolution", 0.0, source),
-                noise_mean=_float(noise, "mean", 0.0, source) if noise is not None else 0.0,
-                noise_stddev=_float(noise, "stddev", 0.0, source) if noise is not None else 0.0,
-                update_rate=_float(sensor, "update_rate", 10.0, source),
+                angle_min=_float(horizontal, "min_angle", None, source, where),
+                angle_max=_float(horizontal, "max_angle", None, source, where),
+                range_min=_float(range_block, "min", None, source, where),
+                range_max=_float(range_block, "max", None, source, where),
+                range_resolution=_float(range_block, "resolution", 0.0, source, where),
+                noise_mean=_float(noise, "mean", 0.0, source, where) if noise is not None else 0.0,
+                noise_stddev=_float(noise, "stddev", 0.0, source, where) if noise is not None else 0.0,
+                update_rate=_float(sensor, "update_rate", 10.0, source, where),
                 link=link,
             )
-            if not (spec.angle_max > spec.angle_min and spec.range_max > spec.range_min >= 0
-                    and spec.update_rate > 0 and spec.noise_stddev >= 0):
-                raise RobotDescriptionError(f"{source}: ray sensor on '{link}' has inconsistent numbers: {spec}")
+            _in_range(spec.update_rate, limits.MIN_LASER_RATE_HZ, limits.MAX_LASER_RATE_HZ,
+                      f"{where}: <update_rate>", source, " Hz")
+            beams_per_s = spec.samples * spec.update_rate
+            if beams_per_s > limits.MAX_LASER_BEAMS_PER_S:
+                raise RobotDescriptionError(
+                    f"{source}: {where}: {spec.samples} <samples> at {spec.update_rate:g} Hz is {beams_per_s:.3g} "
+                    f"beams/s, above the {limits.MAX_LASER_BEAMS_PER_S:.3g} a simulation takes (real lidars: "
+                    f"at most ~250k); lower <samples> or <update_rate>")
+            for tag, value in (("min_angle", spec.angle_min), ("max_angle", spec.angle_max)):
+                _in_range(value, -2 * math.pi, 2 * math.pi, f"{where}: <{tag}>", source, " rad")
+            if not spec.angle_max > spec.angle_min or spec.angle_max - spec.angle_min > 2 * math.pi + 1e-9:
+                raise RobotDescriptionError(f"{source}: {where}: <max_angle> must be above <min_angle>, by at most "
+                                            f"2 pi (got {spec.angle_min:g} .. {spec.angle_max:g})")
+            _in_range(spec.range_max, 0.0, limits.MAX_LASER_RANGE_M, f"{where}: range <max>", source, " m")
+            if not spec.range_max > spec.range_min >= 0:
+                raise RobotDescriptionError(f"{source}: {where}: range <min> {spec.range_min:g} must be >= 0 and "
+                                            f"below <max> {spec.range_max:g}")
+            _in_range(spec.range_resolution, 0.0, spec.range_max, f"{where}: range <resolution>", source, " m")
+            _in_range(spec.noise_stddev, 0.0, spec.range_max, f"{where}: noise <stddev>", source, " m")
+            _in_range(spec.noise_mean, -spec.range_max, spec.range_max, f"{where}: noise <mean>", source, " m")
             return spec
     raise RobotDescriptionError(f"{source}: no Gazebo ray sensor (<gazebo reference=...><sensor type=\"ray\">)")
 
 
-def _sensor_pose(root: ET.Element, link: str) -> np.ndarray:
+def _sensor_pose(root: ET.Element, link: str, source: str = "<urdf>") -> np.ndarray:
     """4x4 of the sensor's <pose> inside its link (identity when absent)."""
     for gazebo in root.findall("gazebo"):
         if gazebo.get("reference") != link:
             continue
         for sensor in gazebo.findall("sensor"):
             pose = sensor.find("pose")
-            if sensor.get("type") in _RAY_SENSOR_TYPES and pose is not None and pose.text:
-                x, y, z, roll, pitch, yaw = (float(v) for v in pose.text.split())
+            if sensor.get("type") in _RAY_SENSOR_TYPES and pose is not None and pose.text and pose.text.strip():
+                words = pose.text.split()
+                what = f"ray sensor on '{link}': <pose>"
+                if len(words) != 6:
+                    raise RobotDescriptionError(f"{source}: {what} must be 6 numbers (x y z roll pitch yaw), "
+                                                f"got {len(words)}: {pose.text.strip()[:60]!r}")
+                x, y, z, roll, pitch, yaw = (_text_number(v, what, source) for v in words)
                 from scipy.spatial.transform import Rotation
 
                 matrix = np.eye(4)
@@ -186,6 +305,46 @@ def _sensor_pose(root: ET.Element, link: str) -> np.ndarray:
                 matrix[:3, 3] = [x, y, z]
                 return matrix
     return np.eye(4)
+
+
+# Numeric attributes of URDF elements: (tag, attribute) -> (count, positive, largest magnitude).
+# Checked before any URDF reader sees them, so that a mistake is named by its link or joint. The
+# bounds are far beyond any robot (1 km, 1000 t) and far below what breaks the physics' floats.
+_LENGTH, _ANGLE, _MASS, _INERTIA, _ANY = 1e3, 1e3, 1e6, 1e9, 1e12
+_URDF_NUMBERS = {
+    ("origin", "xyz"): (3, False, _LENGTH), ("origin", "rpy"): (3, False, _ANGLE), ("axis", "xyz"): (3, False, _LENGTH),
+    ("box", "size"): (3, True, _LENGTH), ("cylinder", "radius"): (1, True, _LENGTH),
+    ("cylinder", "length"): (1, True, _LENGTH), ("sphere", "radius"): (1, True, _LENGTH),
+    ("mesh", "scale"): (3, False, _LENGTH), ("mass", "value"): (1, False, _MASS),
+    **{("inertia", name): (1, False, _INERTIA) for name in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
+    **{("limit", name): (1, False, _ANY) for name in ("lower", "upper", "effort", "velocity")},
+    **{("dynamics", name): (1, False, _ANY) for name in ("damping", "friction")},
+}
+
+
+def _check_urdf_numbers(root: ET.Element, source: str) -> None:
+    for top in root:
+        if not isinstance(top.tag, str):
+            continue
+        owner = f"{top.tag} '{top.get('name')}'" if top.get("name") else f"<{top.tag}>"
+        for element in top.iter():
+            for attribute, text in element.attrib.items():
+                rule = _URDF_NUMBERS.get((element.tag, attribute))
+                if rule is None:
+                    continue
+                count, positive, largest = rule
+                what = f"{owner}: <{element.tag} {attribute}={text.strip()[:60]!r}>"
+                words = text.split()
+                if len(words) != count:
+                    raise RobotDescriptionError(f"{source}: {what} must be {count} number{'s' * (count > 1)}")
+                for word in words:
+                    value = _text_number(word, what, source)
+                    if positive and not value > 0:
+                        raise RobotDescriptionError(f"{source}: {what} must be positive")
+                    if abs(value) > largest:
+                        raise RobotDescriptionError(f"{source}: {what} must be within +-{largest:g}")
+                    if element.tag == "mass" and value < 0:
+                        raise RobotDescriptionError(f"{source}: {what} must not be negative")
 
 
 def _plugin_value(plugin: ET.Element, *tags: str) -> str | None:
@@ -231,10 +390,13 @@ def _wheel_radius(urdf_model, link_name: str, source: str) -> float:
     link = urdf_model.link_map[link_name]
     for element in list(link.collisions) + list(link.visuals):
         geometry = element.geometry
-        if geometry.cylinder is not None:
-            return float(geometry.cylinder.radius)
-        if geometry.sphere is not None:
-            return float(geometry.sphere.radius)
+        shape = geometry.cylinder if geometry.cylinder is not None else geometry.sphere
+        if shape is not None:
+            radius = float(shape.radius) if shape.radius is not None else float("nan")
+            if not (math.isfinite(radius) and 0 < radius <= 100):
+                raise RobotDescriptionError(f"{source}: wheel link '{link_name}': radius {radius:g} must be in "
+                                            f"(0, 100] m")
+            return radius
     raise RobotDescriptionError(f"{source}: wheel link '{link_name}' has no cylinder or sphere geometry")
 
 
@@ -273,6 +435,7 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
         raise RobotDescriptionError(f"{source}: URDF is not valid XML: {error}") from None
     if root.tag != "robot":
         raise RobotDescriptionError(f"{source}: not a URDF (root element <{root.tag}>, expected <robot>)")
+    _check_urdf_numbers(root, source)
     try:
         logging.getLogger("yourdfpy").setLevel(logging.ERROR)
         urdf_model = yourdfpy.URDF.load(io.StringIO(urdf), load_meshes=False, build_collision_scene_graph=False,
@@ -303,12 +466,18 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
         declared_diameter = _plugin_value(plugin, "wheelDiameter", "wheel_diameter")
         declared_torque = _plugin_value(plugin, "torque", "max_wheel_torque")
         if declared_torque is not None:
-            torque = float(declared_torque)
-        if declared_separation is not None and abs(float(declared_separation) - separation) > 1e-6:
-            notices.append(f"diff-drive plugin declares wheelSeparation {float(declared_separation):g} m but the "
+            torque = _text_number(declared_torque, "diff-drive plugin: <torque>", source)
+            if not 0 < torque <= 1e6:
+                raise RobotDescriptionError(f"{source}: diff-drive plugin: <torque> {torque:g} must be in (0, 1e6] N m")
+        if declared_separation is not None:
+            declared_separation = _text_number(declared_separation, "diff-drive plugin: <wheelSeparation>", source)
+        if declared_diameter is not None:
+            declared_diameter = _text_number(declared_diameter, "diff-drive plugin: <wheelDiameter>", source)
+        if declared_separation is not None and abs(declared_separation - separation) > 1e-6:
+            notices.append(f"diff-drive plugin declares wheelSeparation {declared_separation:g} m but the "
                            f"URDF geometry gives {separation:g} m; using the geometry")
-        if declared_diameter is not None and abs(float(declared_diameter) - 2 * radius) > 1e-6:
-            notices.append(f"diff-drive plugin declares wheelDiameter {float(declared_diameter):g} m but the "
+        if declared_diameter is not None and abs(declared_diameter - 2 * radius) > 1e-6:
+            notices.append(f"diff-drive plugin declares wheelDiameter {declared_diameter:g} m but the "
                            f"URDF geometry gives {2 * radius:g} m; using the geometry")
 
     for notice in notices:
@@ -316,14 +485,19 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
     laser = _laser_spec(root, source)
     if laser.link not in urdf_model.link_map:
         raise RobotDescriptionError(f"{source}: ray sensor references unknown link '{laser.link}'")
-    base_T_laser = urdf_model.get_transform(laser.link, base) @ _sensor_pose(root, laser.link)
+    base_T_laser = urdf_model.get_transform(laser.link, base) @ _sensor_pose(root, laser.link, source)
+    if not np.isfinite(base_T_laser).all():
+        raise RobotDescriptionError(f"{source}: the laser link '{laser.link}' has no finite pose in '{base}'")
 
     frictionless = []
     for gazebo in root.findall("gazebo"):
         reference = gazebo.get("reference")
         mu1, mu2 = gazebo.find("mu1"), gazebo.find("mu2")
-        if reference and mu1 is not None and mu2 is not None and float(mu1.text) == 0 and float(mu2.text) == 0:
-            frictionless.append(reference)
+        if reference and mu1 is not None and mu2 is not None:
+            where = f"<gazebo reference='{reference}'>"
+            if _text_number(mu1.text, f"{where} <mu1>", source) == 0 \
+                    and _text_number(mu2.text, f"{where} <mu2>", source) == 0:
+                frictionless.append(reference)
 
     return RobotDescription(
         name=root.get("name", "robot"),
@@ -341,4 +515,5 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
         footprint_xy=_footprint(urdf_model, base),
         max_wheel_torque=torque,
         notices=tuple(notices),
+        source=source,
     )

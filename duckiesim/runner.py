@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from duckiesim import config as configuration
-from duckiesim import interrupts, outputs, se2, tum
+from duckiesim import interrupts, outputs, preflight, se2, tum
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError, DuckiesimError
 from duckiesim.events import KidnapEvent, events_from_config
@@ -239,7 +239,10 @@ def _check_estimate(estimate) -> None:
 
 
 def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:
+    """Build everything a run needs and check what only the parts together can tell (the
+    duration against the laser, a kidnap's target): every fault is found here, before any file."""
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()})
+    preflight.check_duration(config, robot.laser)
     start = None if config.start is None else np.array(config.start, dtype=float)
     changes = (config.world_changes.remove, config.world_changes.add)
     rng = np.random.default_rng(config.seed)
@@ -254,6 +257,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
         start_index = route_driver.random_index(rng)
         start = route_driver.pose_at(start_index)
     world = build_world(robot, config.world, start, *changes)
+    preflight.check_kidnap(config, robot)
     simulation = Simulation(world, robot, rng, config.simulation)
     if driver is None:
         driver = make_driver(config.trajectory, world.spawn_map_T_base, world.routes, world.source)
@@ -341,6 +345,9 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         "localizer": setup.localizer_name,
         "scans": len(log.stamps),
         "sim_seconds": sim_seconds,
+        "requested_seconds": config.duration,
+        # the driver finished (a route without a loop) before the duration asked for
+        "ended_early": bool(setup.driver.finished and sim_seconds < config.duration - setup.robot.laser.period / 2),
         "wall_seconds": wall_seconds,
         "realtime_factor": sim_seconds / wall_seconds if wall_seconds > 0 else None,
     }
@@ -399,7 +406,14 @@ def run(config: RunConfig, out: Path | None = None, viz: Viz | None = None, prog
     with this object (or factory of a LocalizerContext) instead of ``config.localizer``. ``out``
     may not hold another run's results unless ``overwrite`` (which removes them first), and only
     one run writes to it at a time."""
-    setup = prepare(config, driver, localizer)
+    return run_setup(prepare(config, driver, localizer), out, viz, progress, realtime, overwrite)
+
+
+def run_setup(setup: Setup, out: Path | None = None, viz: Viz | None = None, progress: bool = True,
+              realtime: bool = False, overwrite: bool = False) -> RunResult:
+    """``run`` of a prepared setup (the command line prepares first, so that a fault opens no
+    recording)."""
+    config = setup.config
     with contextlib.ExitStack() as stack:
         if out is not None:
             stack.enter_context(outputs.claim_run_folder(Path(out), RESULT_FILES, overwrite))

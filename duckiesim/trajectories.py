@@ -18,6 +18,7 @@ import numpy as np
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
+from duckiesim.limits import MAX_COORDINATE_M, MAX_ROUTE_POINTS
 
 NAMED = ("square", "figure8", "explore")
 
@@ -72,25 +73,56 @@ class Route:
                 raise ConfigError(f"{source}: unknown key '{key}' (known: {', '.join(sorted(known))})")
         if "waypoints" not in data:
             raise ConfigError(f"{source}: missing key 'waypoints'")
-        try:
-            waypoints = tuple((float(p[0]), float(p[1])) for p in data["waypoints"])
-            if any(len(p) != 2 for p in data["waypoints"]):
-                raise ValueError
-        except (TypeError, ValueError, IndexError):
-            raise ConfigError(f"{source}: 'waypoints' must be a list of [x, y] pairs") from None
+        raw = data["waypoints"]
+        if not isinstance(raw, (list, tuple)):
+            raise ConfigError(f"{source}: 'waypoints' must be a list of [x, y] pairs, not {type(raw).__name__}")
+        waypoints = []
+        for index, point in enumerate(raw):
+            if not isinstance(point, (list, tuple)) or len(point) != 2 \
+                    or not all(_is_number(v) for v in point):
+                raise ConfigError(f"{source}: waypoints[{index}] must be an [x, y] pair of numbers, not {_show(point)}")
+            x, y = (float(v) for v in point)
+            if not all(math.isfinite(v) and abs(v) <= MAX_COORDINATE_M for v in (x, y)):
+                raise ConfigError(f"{source}: waypoints[{index}] [{x:g}, {y:g}] must be finite and within "
+                                  f"{MAX_COORDINATE_M:g} m of the origin")
+            waypoints.append((x, y))
         if len(waypoints) < 2:
             raise ConfigError(f"{source}: a route needs at least 2 waypoints")
-        route = Route(waypoints=waypoints, **{k: v for k, v in data.items() if k != "waypoints"})
-        if route.frame not in ("map", "start"):
-            raise ConfigError(f"{source}: 'frame' must be 'map' or 'start', not {route.frame!r}")
-        for name in ("speed", "lookahead", "max_turn_rate"):
-            value = getattr(route, name)
-            if not isinstance(value, (int, float)) or value <= 0:
-                raise ConfigError(f"{source}: '{name}' must be a positive number, not {value!r}")
+        if "loop" in data and not isinstance(data["loop"], bool):
+            raise ConfigError(f"{source}: 'loop' must be true or false, not {_show(data['loop'])}")
+        if "frame" in data and data["frame"] not in ("map", "start"):
+            raise ConfigError(f"{source}: 'frame' must be 'map' or 'start', not {_show(data['frame'])}")
+        limits = {"speed": (10.0, "m/s"), "lookahead": (100.0, "m"), "max_turn_rate": (20.0, "rad/s")}
+        for name, (high, unit) in limits.items():
+            if name not in data:
+                continue
+            value = data[name]
+            if not _is_number(value) or not (math.isfinite(value) and 0 < value <= high):
+                raise ConfigError(f"{source}: '{name}' must be a number in (0, {high:g}] {unit}, not {_show(value)}")
+        route = Route(waypoints=tuple(waypoints), **{k: v for k, v in data.items() if k != "waypoints"})
+        length = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(waypoints, waypoints[1:] + waypoints[:1]))
+        if length < DENSIFY_SPACING_M:
+            raise ConfigError(f"{source}: the waypoints are all in one place: a route must go somewhere")
+        if length / DENSIFY_SPACING_M > MAX_ROUTE_POINTS:
+            raise ConfigError(f"{source}: the route is {length:.3g} m long, more than the "
+                              f"{MAX_ROUTE_POINTS * DENSIFY_SPACING_M / 1000:g} km a route may have")
         return route
 
 
-def _densify(points: np.ndarray, spacing: float = 0.05) -> np.ndarray:
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _show(value) -> str:
+    from duckiesim.config import show
+
+    return show(value)
+
+
+DENSIFY_SPACING_M = 0.05
+
+
+def _densify(points: np.ndarray, spacing: float = DENSIFY_SPACING_M) -> np.ndarray:
     dense = [points[0]]
     for a, b in zip(points[:-1], points[1:]):
         count = max(1, int(math.ceil(np.linalg.norm(b - a) / spacing)))

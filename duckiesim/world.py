@@ -16,11 +16,12 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from duckiesim import resources, se2
+from duckiesim import limits, resources, se2
 from duckiesim.errors import WorldError
 from duckiesim.robot import RobotDescription
 
 ROBOT_GEOM_GROUP = 5
+MIN_TIMESTEP_S = 1e-5  # a world's physics step: smaller ones make a scan cost millions of steps
 WHEEL_VELOCITY_GAIN = 20.0  # N m s / rad: stiff enough to hold a target speed under the load
 
 
@@ -64,10 +65,18 @@ def resolve_world(world: str | Path | None) -> Path:
     """A shipped world's name or a path to an MJCF file (or a ROS map yaml)."""
     if world is None:
         world = "default"
+    if not str(world).strip():
+        raise WorldError(f"world: empty name (shipped: {', '.join(resources.shipped_worlds())}; or give a path)")
     path = Path(world)
     if path.suffix or path.exists():
+        if path.is_dir():
+            raise WorldError(f"{path}: is a folder, not a world file")
+        if path.exists() and not path.is_file():
+            raise WorldError(f"{path}: not a regular file (a world file must be one)")
         if not path.is_file():
             raise WorldError(f"{path}: world file not found")
+        if path.stat().st_size > limits.MAX_XML_BYTES:
+            raise WorldError(f"{path}: larger than {limits.MAX_XML_BYTES // 2**20} MB")
         return path
     shipped = resources.worlds_dir() / f"{world}.xml"
     if not shipped.is_file():
@@ -86,10 +95,80 @@ def _load_world_spec(path: Path) -> mujoco.MjSpec:
         raise WorldError(f"{path}: not an MJCF world (XML error: {error})") from None
     if root.tag != "mujoco":
         raise WorldError(f"{path}: not an MJCF world (root element <{root.tag}>, expected <mujoco>)")
+    _check_mjcf(root, path)
     try:
-        return mujoco.MjSpec.from_file(str(path))
+        spec = mujoco.MjSpec.from_file(str(path))
     except Exception as error:  # mujoco raises ValueError with the parser's message
         raise WorldError(f"{path}: MJCF error: {str(error).strip().splitlines()[0]}") from None
+    geoms = len(spec.geoms)
+    if geoms > limits.MAX_WORLD_GEOMS:  # with its includes
+        raise WorldError(f"{path}: {geoms:,} geoms, above the {limits.MAX_WORLD_GEOMS:,} a world may have")
+    return spec
+
+
+# Numeric attributes of MJCF elements that place or size things (MuJoCo itself takes NaN with a
+# warning, and a NaN geom then "contains" every start).
+_MJCF_NUMBERS = ("pos", "size", "quat", "euler", "axisangle", "xyaxes", "zaxis", "fromto", "mass", "timestep")
+
+
+def _geom_count(element: ET.Element) -> int:
+    """Geoms the element makes, with <replicate count=N> multiplying what it holds."""
+    total = 0
+    for child in element:
+        if child.tag == "geom":
+            total += 1
+        elif child.tag == "replicate":
+            try:
+                count = max(int(child.get("count", "1")), 0)
+            except ValueError:
+                count = 1  # MuJoCo's parser says what is wrong with it
+            total += count * _geom_count(child)
+        elif child.tag != "default":
+            total += _geom_count(child)
+        if total > limits.MAX_WORLD_GEOMS:
+            return total
+    return total
+
+
+def _check_mjcf(root: ET.Element, path: Path) -> None:
+    """Before MuJoCo parses it: every placing or sizing number finite, and the geom count within
+    limits.MAX_WORLD_GEOMS (MuJoCo's time to add geoms grows faster than their number)."""
+    for element in root.iter():
+        for attribute in _MJCF_NUMBERS:
+            text = element.get(attribute)
+            if text is None:
+                continue
+            for word in text.split():
+                try:
+                    value = float(word)
+                except ValueError:
+                    continue  # not a number: MuJoCo's own message says so
+                if not np.isfinite(value):
+                    name = f" name='{element.get('name')}'" if element.get("name") else ""
+                    raise WorldError(f"{path}: <{element.tag}{name}> {attribute}='{text.strip()[:60]}' "
+                                     f"must be finite numbers")
+    for element in root.iter():  # what MuJoCo would allocate for generated assets and elements
+        sizes = {"texture": (("width", "height"), limits.MAX_GRID_CELLS, "texels"),
+                 "hfield": (("nrow", "ncol"), limits.MAX_GRID_CELLS, "cells"),
+                 "flexcomp": (("count",), limits.MAX_WORLD_GEOMS, "elements"),
+                 "composite": (("count",), limits.MAX_WORLD_GEOMS, "elements")}.get(element.tag)
+        if sizes is None:
+            continue
+        attributes, limit, unit = sizes
+        product = 1.0
+        for attribute in attributes:
+            for word in (element.get(attribute) or "").split():
+                try:
+                    product *= max(float(word), 1.0)
+                except ValueError:
+                    pass  # MuJoCo's parser says what is wrong with it
+        if product > limit:
+            name = f" name='{element.get('name')}'" if element.get("name") else ""
+            raise WorldError(f"{path}: <{element.tag}{name}> makes {product:.3g} {unit}, more than the {limit:,} "
+                             f"a world may have")
+    geoms = _geom_count(root)
+    if geoms > limits.MAX_WORLD_GEOMS:
+        raise WorldError(f"{path}: more than the {limits.MAX_WORLD_GEOMS:,} geoms a world may have")
 
 
 def _spawn_pose(spec: mujoco.MjSpec) -> np.ndarray:
@@ -105,10 +184,16 @@ def _spawn_pose(spec: mujoco.MjSpec) -> np.ndarray:
 
 
 def _robot_spec(robot: RobotDescription) -> mujoco.MjSpec:
+    """The robot as an MjSpec; compiled alone first, so that its faults (a missing mesh, a bad
+    inertia) are blamed on its description, not on the world it is put in."""
+    from duckiesim.errors import RobotDescriptionError
+
+    where = robot.source or f"robot '{robot.name}'"
     try:
+        mujoco.MjSpec.from_string(robot.urdf).compile()
         spec = mujoco.MjSpec.from_string(robot.urdf)
     except Exception as error:
-        raise WorldError(f"robot '{robot.name}': MuJoCo rejects the URDF: {str(error).strip().splitlines()[0]}") from None
+        raise RobotDescriptionError(f"{where}: MuJoCo rejects the robot: {_first_line(error)}") from None
     spec.compiler.fusestatic = True
     spec.compiler.discardvisual = True
     root = spec.worldbody.first_body()
@@ -133,6 +218,11 @@ def _robot_spec(robot: RobotDescription) -> mujoco.MjSpec:
                 geom.condim = 1
                 geom.priority = 1
     return spec
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return text[0] if text else type(error).__name__
 
 
 def _obstacles(model: mujoco.MjModel, data: mujoco.MjData, laser_height: float) -> list[Obstacle]:
@@ -164,12 +254,9 @@ def _routes(path: Path) -> dict:
     routes_file = path.with_suffix(".routes.yaml")
     if not routes_file.is_file():
         return {}
-    import yaml
+    from duckiesim import yamlio
 
-    try:
-        routes = yaml.safe_load(routes_file.read_text()) or {}
-    except yaml.YAMLError as error:
-        raise WorldError(f"{routes_file}: not valid YAML: {error}") from None
+    routes = yamlio.load(routes_file, WorldError, "routes file") or {}
     if not isinstance(routes, dict):
         raise WorldError(f"{routes_file}: expected a mapping of route names")
     return routes
@@ -185,6 +272,9 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
     """
     path = resolve_world(world)
     spec = _load_world_spec(path)
+    if not spec.option.timestep >= MIN_TIMESTEP_S:
+        raise WorldError(f"{path}: <option timestep> {spec.option.timestep:g} s must be at least {MIN_TIMESTEP_S:g} s "
+                         f"(duckiesim then steps at most 2 ms)")
     spawn = _spawn_pose(spec)
     map_T_base = spawn if start is None else np.asarray(start, dtype=float)
     for name in remove_geoms:
@@ -193,6 +283,9 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
             raise WorldError(f"{path}: no geom named '{name}' to remove")
         spec.delete(geom)
     for extra in add_obstacles:
+        if spec.geom(extra.name) is not None:
+            raise WorldError(f"{path}: world_changes.add: obstacle '{extra.name}': the world has a geom of that "
+                             f"name already")
         _add_obstacle(spec, extra)
     if not any(g.type == mujoco.mjtGeom.mjGEOM_PLANE for g in spec.worldbody.geoms):
         spec.worldbody.add_geom(name="duckiesim_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
@@ -213,9 +306,14 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
         raise WorldError(f"{path}: does not compile with the robot: {str(error).strip().splitlines()[0]}") from None
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
+    obstacles = _obstacles(model, data, float(robot.base_T_laser_3d[2, 3]))
+    for obstacle in obstacles:
+        reach = np.abs(obstacle.center_xy).max() + np.abs(obstacle.half_size_xy).max()
+        if not reach <= limits.MAX_COORDINATE_M:
+            raise WorldError(f"{path}: geom '{obstacle.name}' reaches {reach:.3g} m from the origin; a world must "
+                             f"lie within {limits.MAX_COORDINATE_M:g} m of it")
     result = World(name=path.stem, source=str(path), model=model, spawn_map_T_base=map_T_base,
-                   obstacles=_obstacles(model, data, float(robot.base_T_laser_3d[2, 3])),
-                   routes=_routes(path), robot_prefix=prefix)
+                   obstacles=obstacles, routes=_routes(path), robot_prefix=prefix)
     _check_start_is_free(result, data, map_T_base)
     return result
 
@@ -254,8 +352,25 @@ def reference_grid(world: World, resolution: float = 0.02, margin: float = 0.5):
     """An occupancy grid rasterized from the world's true geometry (a reference, not a SLAM map)."""
     from duckiesim.maps import rasterize_polygons
 
+    from duckiesim.errors import MapError
+
     polygons, circles = obstacle_shapes(world.obstacles)
+    if not polygons and not circles:
+        raise WorldError(f"{world.source}: no obstacle at the laser's height, nothing to localize against "
+                         f"(add walls, give --map MAP.yaml, or use --localizer none)")
+    low, high = obstacle_bounds(world.obstacles)
+    low, high = low - margin, high + margin
+    cells = np.prod(np.ceil((high - low) / resolution))
+    if cells > limits.MAX_GRID_CELLS:
+        raise MapError(f"{world.source}: the world spans {high[0] - low[0]:.4g} x {high[1] - low[1]:.4g} m: a "
+                       f"{resolution:g} m grid of it would have {cells:.3g} cells, more than "
+                       f"{limits.MAX_GRID_CELLS:.3g}; give a map (--map MAP.yaml) or make the world smaller")
+    return rasterize_polygons(polygons, circles, resolution, (*low, *high))
+
+
+def obstacle_bounds(obstacles: list[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) corners of the box holding every obstacle's footprint."""
+    polygons, circles = obstacle_shapes(obstacles)
     extents = [p for p in polygons] + [np.array([[cx - r, cy - r], [cx + r, cy + r]]) for cx, cy, r in circles]
     corners = np.vstack(extents)
-    low, high = corners.min(axis=0) - margin, corners.max(axis=0) + margin
-    return rasterize_polygons(polygons, circles, resolution, (*low, *high))
+    return corners.min(axis=0), corners.max(axis=0)

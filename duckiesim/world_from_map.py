@@ -14,6 +14,8 @@ import mujoco
 import numpy as np
 
 from duckiesim import se2
+from duckiesim.errors import MapError
+from duckiesim.limits import MAX_WORLD_GEOMS
 from duckiesim.maps import free_spot, load_map, occupied_rectangles
 
 WALL_HEIGHT = 0.5
@@ -30,6 +32,10 @@ def spec_from_map(yaml_path: Path | str) -> mujoco.MjSpec:
                             size=[grid.width_m / 2 + 1, grid.height_m / 2 + 1, 0.1],
                             pos=[centre[0], centre[1], 0.0])
     rectangles = occupied_rectangles(grid)
+    if len(rectangles) > MAX_WORLD_GEOMS:
+        raise MapError(f"{yaml_path}: its occupied cells make {len(rectangles):,} walls, more than the "
+                       f"{MAX_WORLD_GEOMS:,} a world may have (a speckled map? clean it, or give it as --map "
+                       f"of a world drawn in MJCF)")
     # with a rotated origin the rectangles are in the grid's own frame: place them through it
     grid_frame = yaw != 0.0
     quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]

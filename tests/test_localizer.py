@@ -1,7 +1,5 @@
 """The localizer against ground truth on short runs, and its handling of bad scans."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 

@@ -65,7 +65,7 @@ NOT_MJCF = '<robot name="r"/>'
     (["--robot", "{tmp}/missing.xacro"], "missing.xacro: robot description not found"),
     (["--start", "1,2"], "expected X,Y,YAW"),
     (["--start", "3.4,-2.8,0"], "inside obstacle 'box_se'"),
-    (["--duration", "-1"], "duration must be positive"),
+    (["--duration", "-1"], "--duration must be in (0, 864000] s"),
     (["--trajectory", "zigzag"], "unknown trajectory 'zigzag'"),
     (["--config", "{tmp}/unknown_key.yaml"], "unknown key 'speeed'"),
     (["--robot", "{tmp}/no_wheels.urdf"], "continuous"),

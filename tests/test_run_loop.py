@@ -123,3 +123,13 @@ def test_the_log_keeps_every_record_across_chunks():
     np.testing.assert_array_equal(log.ranges[:, 0], np.arange(count, dtype=np.float32))
     assert list(log.health[:3]) == ["tracking", "lost", "tracking"] and log.corrected.sum() == (count + 1) // 2
     np.testing.assert_allclose(log.stamps, 0.025 * np.arange(count))
+
+
+def test_a_route_that_ends_before_the_duration_says_so(tmp_path, capsys):
+    route = tmp_path / "short.yaml"
+    route.write_text("waypoints: [[0.0, 0.0], [0.6, 0.0]]\nframe: start\n")
+    assert main(["run", "--localizer", "none", "--trajectory", str(route), "--duration", "30",
+                 "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["ended_early"] is True and metrics["sim_seconds"] < 10 and metrics["requested_seconds"] == 30
+    assert "the route ended after" in capsys.readouterr().err

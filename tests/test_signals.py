@@ -86,6 +86,9 @@ def _interrupt(kind, number, delay, tmp_path):
     code = process.returncode
     assert "Traceback" not in stderr, stderr
     expected = 130 if number == signal.SIGINT else 143
+    if code == -number:  # only while Python starts, before duckiesim's handlers: nothing done yet
+        assert not out.exists(), (code, stderr)
+        return code
     assert code in (0, expected), (code, stderr)
     statuses = _check_files(out)
     for status in statuses:

@@ -97,6 +97,27 @@ class GlobalSearchConfig:
                      "refine_starts", "refine_points", "max_hypotheses"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"localization.global_search.{name} must be >= 1")
+        for name, high in (("levels", 16), ("coarse_points", 100_000), ("beam_width", 100_000),
+                           ("max_frontier", 10_000_000), ("refine_candidates", 10_000), ("refine_starts", 10_000),
+                           ("refine_points", 100_000), ("max_hypotheses", 10_000), ("refine_iterations", 10_000),
+                           ("through_beams", 100_000)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value > high:
+                raise ConfigError(f"localization.global_search.{name} must be an integer of at most {high:,}, "
+                                  f"not {value!r}")
+        for name in ("min_clearance_m", "keep_margin", "min_coarse_score", "through_margin_m", "ambiguity_margin"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ConfigError(f"localization.global_search.{name} must be a finite number, not {value!r}")
+        if not 0.005 <= self.coarse_resolution_m <= 10.0:
+            raise ConfigError(f"localization.global_search.coarse_resolution_m must be in [0.005, 10] m, "
+                              f"not {self.coarse_resolution_m!r}")
+        if not 0.1 <= self.yaw_step_deg <= 90.0:
+            raise ConfigError(f"localization.global_search.yaw_step_deg must be in [0.1, 90], not {self.yaw_step_deg!r}")
+        if self.through_beams < 0:
+            raise ConfigError("localization.global_search.through_beams must be >= 0")
+        if any(not (isinstance(k, (int, float)) and math.isfinite(k)) for k in self.refine_kernel_m):
+            raise ConfigError("localization.global_search.refine_kernel_m must be finite numbers")
         if self.refine_iterations < 0 or self.min_clearance_m < 0 or self.keep_margin < 0:
             raise ConfigError("refine_iterations, min_clearance_m and keep_margin must be >= 0")
         if not self.refine_kernel_m or min(self.refine_kernel_m) <= 0:

@@ -43,6 +43,9 @@ from duckiesim.errors import ConfigError
 FINE_STAGE_MODES = ("always", "after-coarse", "never")
 
 
+_INT_LIMITS = {"kiss_max_iterations": 10_000, "refine_max_iterations": 10_000, "normal_neighbors": 1000}
+
+
 @dataclass(frozen=True)
 class RegistrationConfig:
     """Everything that tunes scan-to-map registration. Lengths in m, angles in rad."""
@@ -119,8 +122,9 @@ class RegistrationConfig:
                 if not isinstance(value, bool):
                     raise ConfigError(f"registration.{field.name}: {value!r} must be true or false")
             elif field.type in ("int", int):
-                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                    raise ConfigError(f"registration.{field.name}: {value!r} must be an integer >= 1")
+                high = _INT_LIMITS.get(field.name, 1_000_000)
+                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= high:
+                    raise ConfigError(f"registration.{field.name}: {value!r} must be an integer in [1, {high:,}]")
             elif field.name == "fine_stage":
                 if value not in FINE_STAGE_MODES:
                     raise ConfigError(f"registration.fine_stage: {value!r} is not one of {FINE_STAGE_MODES}")

@@ -15,6 +15,18 @@ from duckiesim.localization.global_search import GlobalSearchConfig
 from duckiesim.localization.registration import RegistrationConfig
 
 
+def _check(section: str, name: str, value, low: float, high: float, *, low_open: bool = False,
+           integer: bool = False) -> None:
+    """A finite number (an integer if ``integer``) in [low, high] ((low, high] if ``low_open``)."""
+    kind = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if kind and not isinstance(value, bool) and math.isfinite(value) \
+            and (value > low if low_open else value >= low) and value <= high:
+        return
+    what = "an integer" if integer else "a number"
+    bounds = f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]"
+    raise ConfigError(f"{section}.{name} must be {what} in {bounds}, not {value!r}")
+
+
 @dataclass(frozen=True)
 class MotionNoise:
     """Motion noise in the style of Probabilistic Robotics' odometry model, plus a floor.
@@ -76,6 +88,19 @@ class RecoveryConfig:
     min_jump_m: float = 0.2  # a relocalization this far from the estimate replaces it ...
     min_jump_deg: float = 10.0  # ... as does one this far in yaw
 
+    def __post_init__(self):
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"recovery.enabled must be true or false, not {self.enabled!r}")
+        for name, high in (("uncertain_after_failures", 10**6), ("max_hypotheses", 1000), ("max_failures", 10**6)):
+            _check("recovery", name, getattr(self, name), 1 if name != "max_failures" else 0, high, integer=True)
+        for name, low, high, low_open in (
+                ("search_interval_s", 0.0, 3600.0, False), ("min_search_score", 0.0, 1.0, False),
+                ("min_inlier_share", 0.0, 1.0, False), ("evidence_margin", 0.0, 1e6, False),
+                ("merge_distance_m", 0.0, 1e5, False), ("merge_yaw_deg", 0.0, 360.0, False),
+                ("max_reset_variance", 0.0, 1e12, True), ("min_jump_m", 0.0, 1e5, False),
+                ("min_jump_deg", 0.0, 360.0, False)):
+            _check("recovery", name, getattr(self, name), low, high, low_open=low_open)
+
 
 @dataclass(frozen=True)
 class LocalizerConfig:
@@ -92,6 +117,20 @@ class LocalizerConfig:
     # the robot's laser and the map at run preparation
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     global_search: GlobalSearchConfig = field(default_factory=GlobalSearchConfig)
+
+    def __post_init__(self):
+        if len(self.initial_stddev) != 3:
+            raise ConfigError(f"localization.initial_stddev must be 3 numbers (m, m, rad), not {self.initial_stddev!r}")
+        for value in self.initial_stddev:
+            _check("localization", "initial_stddev", value, 0.0, 1e5, low_open=True)
+        _check("localization", "gate_probability", self.gate_probability, 0.0, 1.0, low_open=True)
+        if self.gate_probability == 1.0:
+            raise ConfigError("localization.gate_probability must be below 1 (1 gates nothing: use 0.999999)")
+        for name in ("icp_score_scale", "original_process_variance"):
+            _check("localization", name, getattr(self, name), 0.0, 1e12, low_open=True)
+        for name in ("uncertain_after_s", "lost_after_s"):
+            _check("localization", name, getattr(self, name), 0.0, 1e6, low_open=True)
+        _check("localization", "lost_after_rejections", self.lost_after_rejections, 1, 10**9, integer=True)
 
 
 @dataclass(frozen=True)
@@ -176,6 +215,13 @@ class AmclConfig:
                 raise _amcl_error(name, f"must be an integer, got {getattr(self, name)!r}")
         if self.min_particles < 1:
             raise _amcl_error("min_particles", "must be >= 1")
+        if self.max_particles > 1_000_000:
+            raise _amcl_error("max_particles", f"must be at most 1,000,000 (nav2's default is 2000), "
+                                               f"not {self.max_particles}")
+        if self.max_beams > 100_000:
+            raise _amcl_error("max_beams", f"must be at most 100,000 (a laser's beams), not {self.max_beams}")
+        if self.resample_interval > 10**6:
+            raise _amcl_error("resample_interval", f"must be at most 1,000,000, not {self.resample_interval}")
         if self.max_particles < self.min_particles:
             raise _amcl_error("max_particles", "must be >= min_particles")
         if self.resample_interval < 1:
@@ -186,6 +232,8 @@ class AmclConfig:
                      "sigma_hit"):
             if not getattr(self, name) > 0:
                 raise _amcl_error(name, f"must be > 0, got {getattr(self, name)!r}")
+        if not 0 < self.pf_z < 1:
+            raise _amcl_error("pf_z", f"must be in (0, 1), got {self.pf_z!r}")
         if not self.pf_err < 1:
             raise _amcl_error("pf_err", f"must be < 1, got {self.pf_err!r}")
         if self.kld_bin_yaw_deg > 360:
