@@ -73,6 +73,7 @@ def _trials(count: int, seed: int):
 
 
 def _interrupt(kind, number, delay, tmp_path):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     command, out = _command(kind, tmp_path)
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
