@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import re
 import sys
 from pathlib import Path
@@ -335,11 +336,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console_main() -> int:
-    """The `duckiesim` command: ``main``, then no signal can end the process while Python shuts
-    down (its files are whole and its status decided: a late Ctrl-C would only garble the exit)."""
+    """The `duckiesim` command: ``main``, then out at once with its status. Its files are whole
+    and closed by then; a late signal, or one that landed inside an import early on (which can
+    leave a half-imported module behind to fail at shutdown), must not change the exit status."""
     status = main()
     interrupts.ignore()
-    return status
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
 
 
 if __name__ == "__main__":
