@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from duckiesim import interrupts
-from duckiesim.errors import DuckiesimError
+from duckiesim.errors import DuckiesimError, caused_by_interrupt
 
 EXIT_USAGE = 2
 
@@ -331,6 +331,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"duckiesim: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
+        print("duckiesim: interrupted", file=sys.stderr)
+        return interrupts.exit_status()
+    except Exception as error:  # a signal inside a C extension's import arrives as its ImportError
+        if not caused_by_interrupt(error):
+            raise
         print("duckiesim: interrupted", file=sys.stderr)
         return interrupts.exit_status()
 

@@ -19,3 +19,15 @@ class MapError(DuckiesimError):
 
 class ConfigError(DuckiesimError):
     """A configuration or scenario file has an unknown key or a bad value."""
+
+
+def caused_by_interrupt(error: BaseException) -> bool:
+    """True if a signal's KeyboardInterrupt is in ``error``'s chain (a C extension interrupted while
+    it imports raises ImportError "from" it): such an error is an interrupt, not a fault."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return False

@@ -19,7 +19,7 @@ import numpy as np
 from duckiesim import config as configuration
 from duckiesim import interrupts, outputs, preflight, se2, tum
 from duckiesim.config import RunConfig
-from duckiesim.errors import ConfigError, DuckiesimError
+from duckiesim.errors import ConfigError, DuckiesimError, caused_by_interrupt
 from duckiesim.events import KidnapEvent, events_from_config
 from duckiesim.localization import registry
 from duckiesim.localization.base import (HEALTH_STATES, Drawables, Estimate, LocalizationMap, Localizer,
@@ -189,6 +189,8 @@ def build_localizer(config: RunConfig, robot: RobotDescription, world: World, se
     except DuckiesimError:
         raise
     except Exception as error:  # noqa: BLE001  (a plug-in that cannot start is the user's to fix: one line)
+        if caused_by_interrupt(error):
+            raise
         raise ConfigError(f"localizer {name!r} could not be built: {_one_line(error)}") from None
     return built, name, localization_map
 

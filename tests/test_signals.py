@@ -110,3 +110,25 @@ def test_one_hundred_signals(tmp_path):
     codes = [_interrupt(kind, number, delay, tmp_path / f"t{index}")
              for index, (kind, number, delay) in enumerate(_trials(100, seed=7))]
     print({code: codes.count(code) for code in set(codes)})
+
+
+def test_an_interrupt_inside_an_import_is_an_interrupt(monkeypatch, capsys):
+    """A Ctrl-C inside a C extension's module init arrives as its ImportError("initialization
+    failed") from the KeyboardInterrupt: the command says interrupted, no traceback, no error."""
+    from duckiesim import cli
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as interrupt:
+            raise ImportError("initialization failed") from interrupt
+
+    monkeypatch.setattr(cli, "_cmd_run", interrupted_import)
+    assert cli.main(["run", "--duration", "1"]) == 130
+    assert capsys.readouterr().err.strip() == "duckiesim: interrupted"
+    def broken_import(args):
+        raise ImportError("no module named x")
+
+    monkeypatch.setattr(cli, "_cmd_run", broken_import)
+    with pytest.raises(ImportError):  # a real import fault is not hidden
+        cli.main(["run", "--duration", "1"])

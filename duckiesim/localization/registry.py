@@ -18,7 +18,7 @@ import importlib
 from dataclasses import dataclass
 from importlib import metadata
 
-from duckiesim.errors import ConfigError
+from duckiesim.errors import ConfigError, caused_by_interrupt
 
 NONE = "none"
 ENTRY_POINT_GROUP = "duckiesim.localizers"
@@ -91,6 +91,8 @@ def factory(name: str):
     try:
         module = importlib.import_module(module_name)
     except Exception as error:  # noqa: BLE001  (a plug-in's own fault is the user's to fix: one line)
+        if caused_by_interrupt(error):  # a Ctrl-C inside the import: not the plug-in's fault
+            raise
         raise ConfigError(f"localizer {name!r}: cannot import {module_name!r} "
                           f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from None
     built = module
