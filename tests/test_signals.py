@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 SCENARIO = """description: two short runs
-run: {duration: 3.0}
+run: {duration: 15.0}
 seeds: [0]
 variants:
   - {name: a, run: {localizer: ekf-icp}}
@@ -27,10 +27,10 @@ def _command(kind: str, tmp_path: Path) -> tuple[list[str], Path]:
     cli = [sys.executable, "-m", "duckiesim.cli"]
     if kind == "run":
         out = tmp_path / "run"
-        return [*cli, "run", "--duration", "6", "--save-scans", "--no-progress", "--out", str(out)], out
+        return [*cli, "run", "--duration", "40", "--save-scans", "--no-progress", "--out", str(out)], out
     if kind == "map":
         out = tmp_path / "maps"
-        return [*cli, "map", "--duration", "20", "--no-progress", "--out", str(out / "m")], out
+        return [*cli, "map", "--duration", "60", "--no-progress", "--out", str(out / "m")], out
     scenario = tmp_path / "tiny.yaml"
     scenario.write_text(SCENARIO)
     out = tmp_path / "exp"
@@ -109,7 +109,9 @@ def test_a_signal_at_a_random_instant_leaves_whole_files(tmp_path, kind, number,
 def test_one_hundred_signals(tmp_path):
     codes = [_interrupt(kind, number, delay, tmp_path / f"t{index}")
              for index, (kind, number, delay) in enumerate(_trials(100, seed=7))]
-    print({code: codes.count(code) for code in set(codes)})
+    counts = {code: codes.count(code) for code in set(codes)}
+    print(counts)
+    assert counts.get(130, 0) + counts.get(143, 0) >= 60  # most land while there is work to stop
 
 
 def test_an_interrupt_inside_an_import_is_an_interrupt(monkeypatch, capsys):
