@@ -125,6 +125,51 @@ class RunResult:
     out: Path | None
 
 
+def _one_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+
+
+class LocalizerFaults:
+    """A localizer step that raises or returns something malformed costs that scan its estimate
+    (the last one is held, "lost"), is counted and reported; the run goes on."""
+
+    def __init__(self):
+        self.count = 0
+        self.first = None
+        self._last = None
+
+    def step(self, localizer, measurement: Measurement) -> Estimate:
+        try:
+            estimate = localizer.step(measurement)
+            _check_estimate(estimate)
+        except Exception as error:  # noqa: BLE001
+            self.count += 1
+            if self.first is None:
+                self.first = f"at {measurement.stamp:.3f} s: {_one_line(error)}"
+                logging.getLogger(__name__).warning("localizer fault %s (counted; the run goes on)", self.first)
+            if self._last is None:
+                return Estimate(np.zeros(3), np.diag([1e6, 1e6, np.pi ** 2]), False, "lost")
+            return Estimate(self._last.map_T_base, self._last.covariance, False, "lost")
+        self._last = estimate
+        return estimate
+
+    def metrics(self) -> dict:
+        return {"localizer_faults": self.count, "localizer_first_fault": self.first}
+
+
+def _check_estimate(estimate) -> None:
+    if not isinstance(estimate, Estimate):
+        raise TypeError(f"step returned {type(estimate).__name__}, not an Estimate")
+    pose, covariance = np.asarray(estimate.map_T_base, dtype=float), np.asarray(estimate.covariance, dtype=float)
+    if pose.shape != (3,) or covariance.shape != (3, 3):
+        raise ValueError(f"estimate shapes {pose.shape} and {covariance.shape}, not (3,) and (3, 3)")
+    if not (np.isfinite(pose).all() and np.isfinite(covariance).all()):
+        raise ValueError("estimate is not finite")
+    if estimate.health not in HEALTH_STATES:
+        raise ValueError(f"health {estimate.health!r} is not one of {', '.join(HEALTH_STATES)}")
+
+
 @dataclass
 class Setup:
     """Everything a run needs, checked and built before anything is written."""
@@ -139,7 +184,7 @@ class Setup:
     localizer_name: str
     localization_map: LocalizationMap | None
     events: list = field(default_factory=list)
-    faults: LocalizerFaults = field(default_factory=lambda: LocalizerFaults())
+    faults: LocalizerFaults = field(default_factory=LocalizerFaults)
 
     def odometry_in_map(self, log: "RunLog") -> np.ndarray:
         """(N, 3) odometry in the map frame, anchored at the true start like a ROS odom frame
@@ -193,51 +238,6 @@ def build_localizer(config: RunConfig, robot: RobotDescription, world: World, se
             raise
         raise ConfigError(f"localizer {name!r} could not be built: {_one_line(error)}") from None
     return built, name, localization_map
-
-
-def _one_line(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
-
-
-class LocalizerFaults:
-    """A localizer step that raises or returns something malformed costs that scan its estimate
-    (the last one is held, "lost"), is counted and reported; the run goes on."""
-
-    def __init__(self):
-        self.count = 0
-        self.first = None
-        self._last = None
-
-    def step(self, localizer, measurement: Measurement) -> Estimate:
-        try:
-            estimate = localizer.step(measurement)
-            _check_estimate(estimate)
-        except Exception as error:  # noqa: BLE001
-            self.count += 1
-            if self.first is None:
-                self.first = f"at {measurement.stamp:.3f} s: {_one_line(error)}"
-                logging.getLogger(__name__).warning("localizer fault %s (counted; the run goes on)", self.first)
-            if self._last is None:
-                return Estimate(np.zeros(3), np.diag([1e6, 1e6, np.pi ** 2]), False, "lost")
-            return Estimate(self._last.map_T_base, self._last.covariance, False, "lost")
-        self._last = estimate
-        return estimate
-
-    def metrics(self) -> dict:
-        return {"localizer_faults": self.count, "localizer_first_fault": self.first}
-
-
-def _check_estimate(estimate) -> None:
-    if not isinstance(estimate, Estimate):
-        raise TypeError(f"step returned {type(estimate).__name__}, not an Estimate")
-    pose, covariance = np.asarray(estimate.map_T_base, dtype=float), np.asarray(estimate.covariance, dtype=float)
-    if pose.shape != (3,) or covariance.shape != (3, 3):
-        raise ValueError(f"estimate shapes {pose.shape} and {covariance.shape}, not (3,) and (3, 3)")
-    if not (np.isfinite(pose).all() and np.isfinite(covariance).all()):
-        raise ValueError("estimate is not finite")
-    if estimate.health not in HEALTH_STATES:
-        raise ValueError(f"health {estimate.health!r} is not one of {', '.join(HEALTH_STATES)}")
 
 
 def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:

@@ -60,4 +60,9 @@ def test_public_api():
 
     for name in duckiesim.__all__:
         assert getattr(duckiesim, name) is not None
-    assert callable(duckiesim.run) and issubclass(duckiesim.Localizer, object)
+    from duckiesim.localization.base import Localizer
+    from duckiesim.runner import run
+
+    assert duckiesim.run is run and duckiesim.Localizer is Localizer
+    with pytest.raises(AttributeError):
+        duckiesim.no_such_name

@@ -96,7 +96,8 @@ def test_scripted_drivers_are_route_drivers():
     assert not driver.keep_running
     driver.close()
     assert not isinstance(ForwardThenQuit(), RouteDriver)
-    _: Driver = ForwardThenQuit()  # the protocol a hand-written driver follows
+    named = [name for name in ("finished", "keep_running", "command", "close") if name in dir(Driver)]
+    assert len(named) == 4 and all(hasattr(ForwardThenQuit(), name) for name in named)  # the whole protocol
 
 
 def test_the_log_keeps_every_record_across_chunks():
