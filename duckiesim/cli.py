@@ -81,6 +81,8 @@ def _robot_options(parser: argparse.ArgumentParser) -> None:
                         metavar="NAME=VALUE", help="xacro argument (repeatable)")
     parser.add_argument("--package", dest="packages", action="append", type=_name_value, default=None,
                         metavar="NAME=DIR", help="resolve $(find NAME) and package://NAME/ to DIR (repeatable)")
+    parser.add_argument("--laser", default=None, metavar="NAME",
+                        help="of a robot with several ray sensors: this one (sensor or link name)")
 
 
 def _log_options(parser: argparse.ArgumentParser) -> None:
@@ -116,7 +118,12 @@ def _build_parser() -> argparse.ArgumentParser:
     urdf = commands.add_parser("urdf", help="expand a xacro robot description to URDF")
     urdf.add_argument("xacro", nargs="?", default=None, help="xacro or URDF file (default: shipped mybot)")
     urdf.add_argument("-o", "--output", default=None, help="write here instead of standard output")
+    urdf.add_argument("--summary", action="store_true", help="print what duckiesim reads from it instead (as robots)")
     _robot_options(urdf)
+
+    robots = commands.add_parser("robots", help="what duckiesim reads from robot descriptions: wheels, laser, fixes")
+    robots.add_argument("xacro", nargs="*", default=None, help="xacro or URDF files (default: the shipped robots)")
+    _robot_options(robots)
 
     run = commands.add_parser("run", help="simulate, localize and write results")
     run.add_argument("--config", default=None, help="YAML run configuration (options below override it)")
@@ -156,6 +163,8 @@ def _build_parser() -> argparse.ArgumentParser:
                          help="scan-matching front end (default) or the true poses (a reference map); with --log: "
                               "a reference to place the scans at (a corrected CARMEN log or a TUM file; default: "
                               "the front end driven by the log)")
+    mapping.add_argument("--robot", default=None, help="robot xacro (default: shipped mybot)")
+    _robot_options(mapping)
     mapping.add_argument("--seed", type=int, default=None)
     mapping.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.pgm/.yaml/.tum/.json")
     mapping.add_argument("--no-progress", action="store_true")
@@ -226,7 +235,16 @@ def _cmd_urdf(args) -> int:
 
         check_out_file(args.output, "-o")
     urdf = expand_xacro(path, dict(args.robot_args or []), {k: Path(v) for k, v in (args.packages or [])})
-    parse_urdf(urdf, str(path))  # the same checks as a run, so a bad robot fails here too
+    robot = parse_urdf(urdf, str(path), laser=args.laser)  # the same checks as a run, so a bad robot fails here too
+    if args.summary:
+        from duckiesim.robot_summary import summary
+
+        text = summary(robot)
+        if args.output:
+            outputs.atomic_write_text(args.output, text)
+        else:
+            sys.stdout.write(text)
+        return 0
     if args.output:
         outputs.atomic_write_text(args.output, urdf)
     else:
@@ -234,8 +252,20 @@ def _cmd_urdf(args) -> int:
     return 0
 
 
+def _cmd_robots(args) -> int:
+    from duckiesim import resources
+    from duckiesim.robot import load_robot
+    from duckiesim.robot_summary import summary
+
+    paths = [Path(p) for p in args.xacro] if args.xacro else [resources.default_robot()]
+    packages = {k: Path(v) for k, v in (args.packages or [])}
+    robots = [load_robot(path, dict(args.robot_args or []), packages, args.laser) for path in paths]
+    sys.stdout.write("\n".join(summary(robot) for robot in robots))  # every one read before any is printed
+    return 0
+
+
 RUN_OPTIONS = ("world", "robot", "map", "trajectory", "teleop", "duration", "seed", "start", "localizer",
-               "initial_pose", "save_scans")
+               "initial_pose", "save_scans", "laser")
 MAP_DEFAULTS = {"trajectory": "explore", "duration": 120.0}  # a map drives its world's exploration
 
 
@@ -505,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
         args = _build_parser().parse_args(argv)
         if args.verbose:
             logging.getLogger("duckiesim").setLevel(logging.INFO)
-        handler = {"urdf": _cmd_urdf, "run": _cmd_run, "map": _cmd_map, "replay": _cmd_replay,
+        handler = {"urdf": _cmd_urdf, "robots": _cmd_robots, "run": _cmd_run, "map": _cmd_map, "replay": _cmd_replay,
                    "experiment": _cmd_experiment, "bench": _cmd_bench}[args.command]
         return handler(args)
     except DuckiesimError as error:

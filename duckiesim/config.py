@@ -56,9 +56,13 @@ def check_pose(name: str, pose) -> None:
         check_number(f"{name} {label}", value, -limits.MAX_COORDINATE_M, limits.MAX_COORDINATE_M)
 
 
+DEFAULT_WHEEL_ACCELERATION = 10.0  # rad/s^2, for a robot whose description allows none
+
+
 @dataclass(frozen=True)
 class SimulationConfig:
-    wheel_acceleration: float = 10.0  # rad/s^2
+    # rad/s^2; None: what the robot's diff-drive plugin allows, else DEFAULT_WHEEL_ACCELERATION
+    wheel_acceleration: float | None = None
     max_timestep: float = 0.002  # s: the physics step is the largest at most this that divides the laser period
     encoders: EncoderNoise = field(default_factory=EncoderNoise)
 
@@ -161,6 +165,7 @@ class RunConfig:
     robot: str | None = None  # xacro path; None: the shipped mybot
     robot_args: dict[str, str] = field(default_factory=dict)
     packages: dict[str, str] = field(default_factory=dict)
+    laser: str | None = None  # of a robot with several ray sensors: this one (sensor or link name)
     map: str | None = None  # ROS map yaml; None: the world's shipped map
     trajectory: str = "figure8"
     teleop: bool = False
@@ -195,6 +200,8 @@ class RunConfig:
         for name in ("robot", "map"):
             if getattr(self, name) is not None and not str(getattr(self, name)).strip():
                 raise ConfigError(f"{name} must name a file, not {show(getattr(self, name))}")
+        if self.laser is not None and (not isinstance(self.laser, str) or not self.laser.strip()):
+            raise ConfigError(f"laser must name one of the robot's ray sensors, not {show(self.laser)}")
         from duckiesim.localization import registry
 
         object.__setattr__(self, "localizer", registry.check(self.localizer))  # an alias: its name
@@ -211,8 +218,9 @@ class RunConfig:
             check_pose("initial_pose", self.initial_pose)
         if self.random_start and self.start is not None:
             raise ConfigError("give either start or random_start, not both")
-        check_number("simulation.wheel_acceleration", self.simulation.wheel_acceleration, 0.0, 1e6,
-                     low_open=True, unit="rad/s^2")
+        if self.simulation.wheel_acceleration is not None:
+            check_number("simulation.wheel_acceleration", self.simulation.wheel_acceleration, 0.0, 1e6,
+                         low_open=True, unit="rad/s^2")
         check_number("simulation.max_timestep", self.simulation.max_timestep, 1e-5, 0.1, unit="s")
         if self.kidnap is not None and not self.kidnap.at < self.duration:
             raise ConfigError(f"kidnap.at {self.kidnap.at:g} s is not within the run's duration "

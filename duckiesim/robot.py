@@ -29,6 +29,7 @@ from duckiesim.scan import LaserSpec
 
 logger = logging.getLogger(__name__)
 
+DEFAULT_WHEEL_TORQUE = 20.0  # N m, when the plugin declares none (Gazebo Sim's drives by velocity)
 _PACKAGE_URI = re.compile(r"package://([^/\"'\s]+)/")
 _RAY_SENSOR_TYPES = ("ray", "gpu_ray", "lidar", "gpu_lidar")
 
@@ -51,8 +52,15 @@ class RobotDescription:
     frictionless_links: tuple[str, ...] = ()
     footprint_xy: np.ndarray = field(default=None, repr=False)  # (4, 2) chassis box corners in base
     max_wheel_torque: float = 20.0
-    notices: tuple[str, ...] = ()
+    notices: tuple[str, ...] = ()  # what was read differently from the text, and why (said once as warnings)
     source: str = ""  # the file it was read from, for messages
+    wheel_signs: tuple[float, float] = (1.0, 1.0)  # joint rotation sign that rolls each wheel forward
+    wheel_acceleration: float | None = None  # rad/s^2 the diff-drive plugin allows (None: it is silent)
+    mujoco_urdf: str = ""  # the URDF as MuJoCo takes it (see urdf_physics)
+    wheel_bottom_z: float = 0.0  # the floor's height in the root link's frame (where the wheels touch it)
+    lasers: tuple[str, ...] = ()  # every ray sensor's name
+    caster_links: tuple[str, ...] = ()  # links other than the wheels that touch the floor
+    body_radius_m: float = 0.0  # the collision geometry's reach from the root link in the plane
 
     @property
     def base_T_laser(self) -> np.ndarray:
@@ -124,7 +132,8 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
     for name, folder in (packages or {}).items():
         if not Path(folder).is_dir():
             raise RobotDescriptionError(f"package '{name}': folder {folder} not found (--package {name}=DIR)")
-    packages = {**resources.default_packages(), **(packages or {})}
+    # Absolute: xacro resolves an include's relative path against the including file's folder.
+    packages = {**resources.default_packages(), **{name: Path(folder).resolve() for name, folder in (packages or {}).items()}}
     mappings = {str(k): str(v) for k, v in (args or {}).items()}  # xacro writes into the dict
     given, known_args = set(mappings), set()
     xacro.substitution_args_context["filename"] = str(path)
@@ -195,10 +204,10 @@ def _deadline(seconds: float):
 
 
 def load_robot(path: Path | str | None = None, args: dict[str, str] | None = None,
-               packages: dict[str, Path] | None = None) -> RobotDescription:
+               packages: dict[str, Path] | None = None, laser: str | None = None) -> RobotDescription:
     """Expand and read a robot description (default: the shipped mybot)."""
     path = Path(path) if path is not None else resources.default_robot()
-    return parse_urdf(expand_xacro(path, args, packages), source=str(path))
+    return parse_urdf(expand_xacro(path, args, packages), source=str(path), laser=laser)
 
 
 def _text_number(text: str | None, what: str, source: str) -> float:
@@ -226,85 +235,137 @@ def _in_range(value: float, low: float, high: float, what: str, source: str, hin
         raise RobotDescriptionError(f"{source}: {what} {value:g} must be in [{low:g}, {high:g}]{hint}")
 
 
-def _laser_spec(root: ET.Element, source: str) -> LaserSpec:
+FULL_TURN_SLACK_RAD = 1e-3  # a fan written 0 .. 6.28319 (2 pi rounded up) is a full turn, not an error
+
+
+@dataclass(frozen=True)
+class _RaySensor:
+    name: str
+    link: str
+    element: ET.Element
+
+
+def _ray_sensors(root: ET.Element, source: str) -> list[_RaySensor]:
+    """Every planar ray sensor of every Gazebo generation: ``<sensor type="ray|gpu_ray|lidar|gpu_lidar">``
+    inside ``<gazebo reference="LINK">``."""
+    sensors = []
     for gazebo in root.findall("gazebo"):
         for sensor in gazebo.findall("sensor"):
             if sensor.get("type") not in _RAY_SENSOR_TYPES:
                 continue
             link = gazebo.get("reference")
             if not link:
-                raise RobotDescriptionError(f"{source}: ray sensor '{sensor.get('name')}' has no link reference")
-            where = f"ray sensor on '{link}'"
-            ray = sensor.find("ray")
-            if ray is None:
-                ray = sensor.find("lidar")
-            if ray is None:
-                raise RobotDescriptionError(f"{source}: {where} has no <ray> block")
-            horizontal = ray.find("scan/horizontal")
-            range_block = ray.find("range")
-            noise = ray.find("noise")
-            samples_value = _float(horizontal, "samples", None, source, where)
-            if samples_value != int(samples_value) or not 1 <= samples_value <= limits.MAX_LASER_SAMPLES:
-                raise RobotDescriptionError(f"{source}: {where}: <samples> must be a whole number in "
-                                            f"[1, {limits.MAX_LASER_SAMPLES:,}], not {samples_value:g}")
-            samples = int(samples_value)
-            spec = LaserSpec(
-                samples=samples,
-                angle_min=_float(horizontal, "min_angle", None, source, where),
-                angle_max=_float(horizontal, "max_angle", None, source, where),
-                range_min=_float(range_block, "min", None, source, where),
-                range_max=_float(range_block, "max", None, source, where),
-                range_resolution=_float(range_block, "resolution", 0.0, source, where),
-                noise_mean=_float(noise, "mean", 0.0, source, where) if noise is not None else 0.0,
-                noise_stddev=_float(noise, "stddev", 0.0, source, where) if noise is not None else 0.0,
-                update_rate=_float(sensor, "update_rate", 10.0, source, where),
-                link=link,
-            )
-            _in_range(spec.update_rate, limits.MIN_LASER_RATE_HZ, limits.MAX_LASER_RATE_HZ,
-                      f"{where}: <update_rate>", source, " Hz")
-            beams_per_s = spec.samples * spec.update_rate
-            if beams_per_s > limits.MAX_LASER_BEAMS_PER_S:
-                raise RobotDescriptionError(
-                    f"{source}: {where}: {spec.samples} <samples> at {spec.update_rate:g} Hz is {beams_per_s:.3g} "
-                    f"beams/s, above the {limits.MAX_LASER_BEAMS_PER_S:.3g} a simulation takes (real lidars: "
-                    f"at most ~250k); lower <samples> or <update_rate>")
-            for tag, value in (("min_angle", spec.angle_min), ("max_angle", spec.angle_max)):
-                _in_range(value, -2 * math.pi, 2 * math.pi, f"{where}: <{tag}>", source, " rad")
-            if not spec.angle_max > spec.angle_min or spec.angle_max - spec.angle_min > 2 * math.pi + 1e-9:
-                raise RobotDescriptionError(f"{source}: {where}: <max_angle> must be above <min_angle>, by at most "
-                                            f"2 pi (got {spec.angle_min:g} .. {spec.angle_max:g})")
-            _in_range(spec.range_max, 0.0, limits.MAX_LASER_RANGE_M, f"{where}: range <max>", source, " m")
-            if not spec.range_max > spec.range_min >= 0:
-                raise RobotDescriptionError(f"{source}: {where}: range <min> {spec.range_min:g} must be >= 0 and "
-                                            f"below <max> {spec.range_max:g}")
-            _in_range(spec.range_resolution, 0.0, spec.range_max, f"{where}: range <resolution>", source, " m")
-            _in_range(spec.noise_stddev, 0.0, spec.range_max, f"{where}: noise <stddev>", source, " m")
-            _in_range(spec.noise_mean, -spec.range_max, spec.range_max, f"{where}: noise <mean>", source, " m")
-            return spec
-    raise RobotDescriptionError(f"{source}: no Gazebo ray sensor (<gazebo reference=...><sensor type=\"ray\">)")
+                raise RobotDescriptionError(f"{source}: ray sensor '{sensor.get('name')}' has no link reference "
+                                            f"(<gazebo reference=\"LINK\">)")
+            sensors.append(_RaySensor(sensor.get("name") or link, link, sensor))
+    return sensors
 
 
-def _sensor_pose(root: ET.Element, link: str, source: str = "<urdf>") -> np.ndarray:
-    """4x4 of the sensor's <pose> inside its link (identity when absent)."""
-    for gazebo in root.findall("gazebo"):
-        if gazebo.get("reference") != link:
-            continue
-        for sensor in gazebo.findall("sensor"):
-            pose = sensor.find("pose")
-            if sensor.get("type") in _RAY_SENSOR_TYPES and pose is not None and pose.text and pose.text.strip():
-                words = pose.text.split()
-                what = f"ray sensor on '{link}': <pose>"
-                if len(words) != 6:
-                    raise RobotDescriptionError(f"{source}: {what} must be 6 numbers (x y z roll pitch yaw), "
-                                                f"got {len(words)}: {pose.text.strip()[:60]!r}")
-                x, y, z, roll, pitch, yaw = (_text_number(v, what, source) for v in words)
-                from scipy.spatial.transform import Rotation
+def _choose_laser(sensors: list[_RaySensor], laser: str | None, source: str) -> tuple[_RaySensor, list[str]]:
+    """The sensor named ``laser`` (its name or its link's), or the first one with a notice when a
+    robot has several and none was asked for."""
+    names = [f"{s.name} (on {s.link})" for s in sensors]
+    if not sensors:
+        raise RobotDescriptionError(f"{source}: no Gazebo ray sensor (<gazebo reference=...><sensor type=\"ray\">)")
+    if laser is not None:
+        chosen = [s for s in sensors if laser in (s.name, s.link)]
+        if not chosen:
+            raise RobotDescriptionError(f"{source}: no laser named '{laser}' (--laser); it has: {', '.join(names)}")
+        return chosen[0], []
+    if len(sensors) > 1:
+        return sensors[0], [f"{len(sensors)} lasers ({', '.join(names)}): using '{sensors[0].name}' "
+                            f"(--laser NAME to choose)"]
+    return sensors[0], []
 
-                matrix = np.eye(4)
-                matrix[:3, :3] = Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix()
-                matrix[:3, 3] = [x, y, z]
-                return matrix
-    return np.eye(4)
+
+def _laser_spec(sensor: _RaySensor, source: str) -> tuple[LaserSpec, list[str]]:
+    link, element = sensor.link, sensor.element
+    where = f"ray sensor '{sensor.name}' on '{link}'"
+    notices = []
+    ray = element.find("ray")
+    if ray is None:
+        ray = element.find("lidar")  # Gazebo Sim (gz) names the block <lidar>
+    if ray is None:
+        raise RobotDescriptionError(f"{source}: {where} has no <ray> (or <lidar>) block")
+    horizontal = ray.find("scan/horizontal")
+    if horizontal is None:
+        raise RobotDescriptionError(f"{source}: {where} lacks <scan><horizontal>")
+    range_block = ray.find("range")
+    noise = ray.find("noise")
+    samples_value = _float(horizontal, "samples", None, source, where)
+    # Gazebo returns samples x resolution readings (the horizontal <resolution>, 1 by default)
+    multiplier = _float(horizontal, "resolution", 1.0, source, where)
+    if not 0 < multiplier <= limits.MAX_LASER_SAMPLES:
+        raise RobotDescriptionError(f"{source}: {where}: horizontal <resolution> {multiplier:g} must be positive")
+    if samples_value != int(samples_value) or not 1 <= samples_value * multiplier <= limits.MAX_LASER_SAMPLES:
+        raise RobotDescriptionError(f"{source}: {where}: <samples> must be a whole number in "
+                                    f"[1, {limits.MAX_LASER_SAMPLES:,}], not {samples_value:g}")
+    samples = max(1, int(round(samples_value * multiplier)))
+    vertical = ray.find("scan/vertical")
+    if vertical is not None and _float(vertical, "samples", 1.0, source, where) > 1:
+        notices.append(f"{where} is a 3D lidar (vertical samples > 1): duckiesim casts its horizontal plane only")
+    if noise is not None and (noise.findtext("type") or noise.get("type") or "gaussian").strip() not in (
+            "gaussian", "gaussian_quantized", "none"):
+        notices.append(f"{where}: noise type {(noise.findtext('type') or noise.get('type')).strip()!r} "
+                       f"simulated as gaussian")
+    spec = LaserSpec(
+        samples=samples,
+        angle_min=_float(horizontal, "min_angle", None, source, where),
+        angle_max=_float(horizontal, "max_angle", None, source, where),
+        range_min=_float(range_block, "min", None, source, where),
+        range_max=_float(range_block, "max", None, source, where),
+        range_resolution=_float(range_block, "resolution", 0.0, source, where),
+        noise_mean=_float(noise, "mean", 0.0, source, where) if noise is not None else 0.0,
+        noise_stddev=_float(noise, "stddev", 0.0, source, where) if noise is not None else 0.0,
+        update_rate=_float(element, "update_rate", 10.0, source, where),
+        link=link,
+        name=sensor.name,
+    )
+    _in_range(spec.update_rate, limits.MIN_LASER_RATE_HZ, limits.MAX_LASER_RATE_HZ,
+              f"{where}: <update_rate>", source, " Hz")
+    beams_per_s = spec.samples * spec.update_rate
+    if beams_per_s > limits.MAX_LASER_BEAMS_PER_S:
+        raise RobotDescriptionError(
+            f"{source}: {where}: {spec.samples} <samples> at {spec.update_rate:g} Hz is {beams_per_s:.3g} "
+            f"beams/s, above the {limits.MAX_LASER_BEAMS_PER_S:.3g} a simulation takes (real lidars: "
+            f"at most ~250k); lower <samples> or <update_rate>")
+    turn = 2 * math.pi + FULL_TURN_SLACK_RAD
+    for tag, value in (("min_angle", spec.angle_min), ("max_angle", spec.angle_max)):
+        _in_range(value, -turn, turn, f"{where}: <{tag}>", source, " rad")
+    if not spec.angle_max > spec.angle_min or spec.angle_max - spec.angle_min > turn:
+        raise RobotDescriptionError(f"{source}: {where}: <max_angle> must be above <min_angle>, by at most "
+                                    f"2 pi (got {spec.angle_min:g} .. {spec.angle_max:g})")
+    _in_range(spec.range_max, 0.0, limits.MAX_LASER_RANGE_M, f"{where}: range <max>", source, " m")
+    if not spec.range_max > spec.range_min >= 0:
+        raise RobotDescriptionError(f"{source}: {where}: range <min> {spec.range_min:g} must be >= 0 and "
+                                    f"below <max> {spec.range_max:g}")
+    _in_range(spec.range_resolution, 0.0, spec.range_max, f"{where}: range <resolution>", source, " m")
+    _in_range(spec.noise_stddev, 0.0, spec.range_max, f"{where}: noise <stddev>", source, " m")
+    _in_range(spec.noise_mean, -spec.range_max, spec.range_max, f"{where}: noise <mean>", source, " m")
+    return spec, notices
+
+
+def _sensor_pose(sensor: _RaySensor, source: str = "<urdf>") -> np.ndarray:
+    """4x4 of the sensor's <pose> inside its link (identity when absent); SDF's
+    ``degrees="true"`` gives the angles in degrees."""
+    pose = sensor.element.find("pose")
+    if pose is None or not pose.text or not pose.text.strip():
+        return np.eye(4)
+    words = pose.text.split()
+    what = f"ray sensor '{sensor.name}' on '{sensor.link}': <pose>"
+    if len(words) != 6:
+        raise RobotDescriptionError(f"{source}: {what} must be 6 numbers (x y z roll pitch yaw), "
+                                    f"got {len(words)}: {pose.text.strip()[:60]!r}")
+    x, y, z, roll, pitch, yaw = (_text_number(v, what, source) for v in words)
+    if abs(max(x, y, z, key=abs)) > _LENGTH:
+        raise RobotDescriptionError(f"{source}: {what} must be within +-{_LENGTH:g} m")
+    from scipy.spatial.transform import Rotation
+
+    matrix = np.eye(4)
+    degrees = (pose.get("degrees") or "").strip().lower() in ("true", "1")
+    matrix[:3, :3] = Rotation.from_euler("xyz", [roll, pitch, yaw], degrees=degrees).as_matrix()
+    matrix[:3, 3] = [x, y, z]
+    return matrix
 
 
 # Numeric attributes of URDF elements: (tag, attribute) -> (count, positive, largest magnitude).
@@ -350,33 +411,82 @@ def _check_urdf_numbers(root: ET.Element, source: str) -> None:
 def _plugin_value(plugin: ET.Element, *tags: str) -> str | None:
     for tag in tags:
         node = plugin.find(tag)
-        if node is not None and node.text:
+        if node is not None and node.text and node.text.strip():
             return node.text.strip()
     return None
 
 
 def _diff_drive_plugin(root: ET.Element) -> ET.Element | None:
+    """The diff-drive plugin of any Gazebo generation: gazebo_ros (``libgazebo_ros_diff_drive.so``,
+    ROS 1 and 2) and Gazebo Sim's system (``gz-sim-diff-drive-system``, ``gz::sim::systems::DiffDrive``,
+    ``ignition-gazebo-diff-drive-system``)."""
     for gazebo in root.findall("gazebo"):
         for plugin in gazebo.findall("plugin"):
-            if "diff_drive" in (plugin.get("filename", "") + plugin.get("name", "")).lower():
+            words = (plugin.get("filename", "") + " " + plugin.get("name", "")).lower()
+            if "diffdrive" in words.replace("_", "").replace("-", ""):
                 return plugin
     return None
 
 
-def _wheel_joints(urdf_model, plugin: ET.Element | None, source: str) -> tuple[str, str]:
+@dataclass(frozen=True)
+class _DriveDeclaration:
+    """What a diff-drive plugin declares, in SI units (None where it is silent)."""
+
+    left: str | None = None
+    right: str | None = None
+    separation: float | None = None
+    radius: float | None = None
+    torque: float | None = None
+    rim_acceleration: float | None = None  # m/s^2 of the wheels' rim (gazebo_ros), or the body's (gz)
+
+
+def _drive_declaration(plugin: ET.Element | None, source: str) -> tuple[_DriveDeclaration, list[str]]:
+    if plugin is None:
+        return _DriveDeclaration(), []
+    notices = []
+
+    def number(tags, low, high, unit):
+        text = _plugin_value(plugin, *tags)
+        if text is None:
+            return None
+        what = f"diff-drive plugin: <{next(t for t in tags if _plugin_value(plugin, t) is not None)}>"
+        value = _text_number(text, what, source)
+        if not low < value <= high:
+            raise RobotDescriptionError(f"{source}: {what} {value:g} must be in ({low:g}, {high:g}] {unit}")
+        return value
+
+    lefts = [n.text.strip() for tag in ("leftJoint", "left_joint") for n in plugin.findall(tag) if n.text]
+    rights = [n.text.strip() for tag in ("rightJoint", "right_joint") for n in plugin.findall(tag) if n.text]
+    if len(lefts) > 1 or len(rights) > 1:
+        notices.append(f"diff-drive plugin names {len(lefts)} left and {len(rights)} right joints (skid steer): "
+                       f"duckiesim drives the first pair ({lefts[0] if lefts else '?'}, {rights[0] if rights else '?'})")
+    diameter = number(("wheelDiameter", "wheel_diameter"), 0.0, 200.0, "m")
+    radius = number(("wheel_radius",), 0.0, 100.0, "m")
+    acceleration = number(("wheelAcceleration", "max_wheel_acceleration", "max_linear_acceleration"), 0.0, 1e6, "m/s^2")
+    declared = _DriveDeclaration(
+        left=lefts[0] if lefts else None, right=rights[0] if rights else None,
+        separation=number(("wheelSeparation", "wheel_separation"), 0.0, 1000.0, "m"),
+        radius=radius if radius is not None else (diameter / 2 if diameter is not None else None),
+        torque=number(("wheelTorque", "torque", "max_wheel_torque"), 0.0, 1e6, "N m"),
+        rim_acceleration=acceleration)
+    return declared, notices
+
+
+def _wheel_joints(urdf_model, declared: _DriveDeclaration, source: str) -> tuple[str, str]:
+    """(left, right) wheel joints: the plugin's, or the two continuous joints."""
     joints = urdf_model.joint_map
     continuous = [name for name, joint in joints.items() if joint.type == "continuous"]
-    if plugin is not None:
-        left = _plugin_value(plugin, "leftJoint", "left_joint")
-        right = _plugin_value(plugin, "rightJoint", "right_joint")
-        for side, name in (("left", left), ("right", right)):
+    if declared.left is not None or declared.right is not None:
+        for side, name in (("left", declared.left), ("right", declared.right)):
             if name is None:
                 raise RobotDescriptionError(f"{source}: diff-drive plugin names no {side} joint")
-            if name not in continuous:
-                raise RobotDescriptionError(
-                    f"{source}: diff-drive {side} joint '{name}' is not a continuous joint of the URDF"
-                )
-        return left, right
+            if name not in joints:
+                raise RobotDescriptionError(f"{source}: diff-drive {side} joint '{name}' is not a joint of the URDF "
+                                            f"(continuous joints: {', '.join(continuous) or 'none'})")
+            if joints[name].type != "continuous":
+                raise RobotDescriptionError(f"{source}: joint '{name}' (diff-drive {side} wheel) is {joints[name].type}, "
+                                            f"not continuous: a wheel must turn without limits")
+        return declared.left, declared.right
     if len(continuous) != 2:
         raise RobotDescriptionError(
             f"{source}: needs two continuous wheel joints (or a diff-drive plugin naming them), found {len(continuous)}"
@@ -386,7 +496,8 @@ def _wheel_joints(urdf_model, plugin: ET.Element | None, source: str) -> tuple[s
     return by_y[1], by_y[0]
 
 
-def _wheel_radius(urdf_model, link_name: str, source: str) -> float:
+def _wheel_radius(urdf_model, link_name: str, declared_radius: float | None, source: str) -> float | None:
+    """The wheel's radius from its collision (else visual) cylinder or sphere; None if it has neither."""
     link = urdf_model.link_map[link_name]
     for element in list(link.collisions) + list(link.visuals):
         geometry = element.geometry
@@ -397,7 +508,24 @@ def _wheel_radius(urdf_model, link_name: str, source: str) -> float:
                 raise RobotDescriptionError(f"{source}: wheel link '{link_name}': radius {radius:g} must be in "
                                             f"(0, 100] m")
             return radius
-    raise RobotDescriptionError(f"{source}: wheel link '{link_name}' has no cylinder or sphere geometry")
+    return declared_radius
+
+
+def _wheel_sign(urdf_model, joint_name: str, source: str) -> float:
+    """+1 if turning the joint positively rolls the robot forward, -1 if backward: whatever the
+    joint's frame and axis, a wheel rolling on the floor moves its hub at omega x (hub - contact),
+    forward when the spin axis, in the root frame, points to +y."""
+    joint = urdf_model.joint_map[joint_name]
+    axis = np.asarray(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
+    if not np.linalg.norm(axis) > 0:
+        raise RobotDescriptionError(f"{source}: joint '{joint_name}': <axis xyz> must not be zero")
+    base_R_joint = urdf_model.get_transform(joint.child, urdf_model.base_link)[:3, :3]
+    axis_base = base_R_joint @ (axis / np.linalg.norm(axis))
+    if abs(axis_base[1]) < math.cos(math.radians(10.0)):
+        raise RobotDescriptionError(
+            f"{source}: joint '{joint_name}': its axis points ({axis_base[0]:.2f}, {axis_base[1]:.2f}, "
+            f"{axis_base[2]:.2f}) in '{urdf_model.base_link}', not across the robot (along y): not a drive wheel")
+    return 1.0 if axis_base[1] > 0 else -1.0
 
 
 def _footprint(urdf_model, root_link: str) -> np.ndarray | None:
@@ -425,9 +553,12 @@ def _warn_once(source: str, notice: str) -> None:
     logger.warning("%s: %s", source, notice)
 
 
-def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
-    """Read a URDF string into a RobotDescription, checking what duckiesim needs."""
+def parse_urdf(urdf: str, source: str = "<urdf>", laser: str | None = None) -> RobotDescription:
+    """Read a URDF string into a RobotDescription, checking what duckiesim needs; ``laser`` picks
+    one of several ray sensors by its name or its link's."""
     import yourdfpy
+
+    from duckiesim import urdf_physics
 
     try:
         root = ET.fromstring(urdf)
@@ -442,52 +573,61 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
                                         build_scene_graph=True)
     except Exception as error:  # yourdfpy raises several kinds on malformed URDF
         raise RobotDescriptionError(f"{source}: URDF could not be read: {error}") from None
+    if urdf_model.base_link is None or urdf_model.base_link not in urdf_model.link_map:
+        raise RobotDescriptionError(f"{source}: URDF has no single root link")
 
-    plugin = _diff_drive_plugin(root)
-    left, right = _wheel_joints(urdf_model, plugin, source)
+    declared, notices = _drive_declaration(_diff_drive_plugin(root), source)
+    left, right = _wheel_joints(urdf_model, declared, source)
     base = urdf_model.base_link
     left_link = urdf_model.joint_map[left].child
     right_link = urdf_model.joint_map[right].child
-    radius = _wheel_radius(urdf_model, left_link, source)
-    right_radius = _wheel_radius(urdf_model, right_link, source)
-    if abs(radius - right_radius) > 1e-9:
-        raise RobotDescriptionError(f"{source}: wheels differ in radius ({radius} vs {right_radius})")
     base_T_left = urdf_model.get_transform(left_link, base)
     base_T_right = urdf_model.get_transform(right_link, base)
+    if base_T_left[1, 3] < base_T_right[1, 3]:
+        notices.append(f"the left wheel joint '{left}' is on the robot's right (y {base_T_left[1, 3]:g} m < "
+                       f"{base_T_right[1, 3]:g} m): the two are swapped so that positive yaw turns left")
+        left, right, left_link, right_link = right, left, right_link, left_link
+        base_T_left, base_T_right = base_T_right, base_T_left
+    radius = _wheel_radius(urdf_model, left_link, declared.radius, source)
+    right_radius = _wheel_radius(urdf_model, right_link, declared.radius, source)
+    if radius is None or right_radius is None:
+        raise RobotDescriptionError(f"{source}: wheel link '{left_link if radius is None else right_link}' has no "
+                                    f"cylinder or sphere geometry and the diff-drive plugin declares no wheel "
+                                    f"diameter or radius")
+    if abs(radius - right_radius) > 1e-9:
+        raise RobotDescriptionError(f"{source}: wheels differ in radius ({radius} vs {right_radius})")
     separation = float(abs(base_T_left[1, 3] - base_T_right[1, 3]))
     axle_x = float(0.5 * (base_T_left[0, 3] + base_T_right[0, 3]))
-    if separation <= 0:
+    if not separation > 1e-3:
         raise RobotDescriptionError(f"{source}: wheel joints '{left}' and '{right}' are not apart along y")
+    signs = (_wheel_sign(urdf_model, left, source), _wheel_sign(urdf_model, right, source))
+    for joint, sign in zip((left, right), signs):
+        if sign < 0:
+            notices.append(f"wheel joint '{joint}' turns backward for a positive rotation (its axis points to the "
+                           f"robot's right): driven and read with the sign reversed")
+    if declared.separation is not None and abs(declared.separation - separation) > 1e-3:
+        notices.append(f"diff-drive plugin declares a wheel separation of {declared.separation:g} m but the "
+                       f"URDF geometry gives {separation:g} m; using the geometry")
+    if declared.radius is not None and abs(declared.radius - radius) > 5e-4:
+        notices.append(f"diff-drive plugin declares a wheel diameter of {2 * declared.radius:g} m but the "
+                       f"URDF geometry gives {2 * radius:g} m; using the geometry")
+    wheel_acceleration = declared.rim_acceleration / radius if declared.rim_acceleration is not None else None
 
-    notices = []
-    torque = 20.0
-    if plugin is not None:
-        declared_separation = _plugin_value(plugin, "wheelSeparation", "wheel_separation")
-        declared_diameter = _plugin_value(plugin, "wheelDiameter", "wheel_diameter")
-        declared_torque = _plugin_value(plugin, "torque", "max_wheel_torque")
-        if declared_torque is not None:
-            torque = _text_number(declared_torque, "diff-drive plugin: <torque>", source)
-            if not 0 < torque <= 1e6:
-                raise RobotDescriptionError(f"{source}: diff-drive plugin: <torque> {torque:g} must be in (0, 1e6] N m")
-        if declared_separation is not None:
-            declared_separation = _text_number(declared_separation, "diff-drive plugin: <wheelSeparation>", source)
-        if declared_diameter is not None:
-            declared_diameter = _text_number(declared_diameter, "diff-drive plugin: <wheelDiameter>", source)
-        if declared_separation is not None and abs(declared_separation - separation) > 1e-6:
-            notices.append(f"diff-drive plugin declares wheelSeparation {declared_separation:g} m but the "
-                           f"URDF geometry gives {separation:g} m; using the geometry")
-        if declared_diameter is not None and abs(declared_diameter - 2 * radius) > 1e-6:
-            notices.append(f"diff-drive plugin declares wheelDiameter {declared_diameter:g} m but the "
-                           f"URDF geometry gives {2 * radius:g} m; using the geometry")
-
-    for notice in notices:
-        _warn_once(source, notice)
-    laser = _laser_spec(root, source)
-    if laser.link not in urdf_model.link_map:
-        raise RobotDescriptionError(f"{source}: ray sensor references unknown link '{laser.link}'")
-    base_T_laser = urdf_model.get_transform(laser.link, base) @ _sensor_pose(root, laser.link, source)
+    sensors = _ray_sensors(root, source)
+    chosen, laser_notices = _choose_laser(sensors, laser, source)
+    spec, spec_notices = _laser_spec(chosen, source)
+    notices += laser_notices + spec_notices
+    if spec.link not in urdf_model.link_map:
+        raise RobotDescriptionError(f"{source}: ray sensor '{chosen.name}' references unknown link '{spec.link}'")
+    base_T_laser = urdf_model.get_transform(spec.link, base) @ _sensor_pose(chosen, source)
     if not np.isfinite(base_T_laser).all():
-        raise RobotDescriptionError(f"{source}: the laser link '{laser.link}' has no finite pose in '{base}'")
+        raise RobotDescriptionError(f"{source}: the laser link '{spec.link}' has no finite pose in '{base}'")
+    tilt = math.degrees(math.acos(min(1.0, abs(base_T_laser[2, 2]))))
+    if tilt > 10.0:
+        raise RobotDescriptionError(f"{source}: ray sensor '{chosen.name}' is tilted {tilt:.0f} degrees from the "
+                                    f"floor's plane: duckiesim needs a planar (horizontal) laser")
+    if base_T_laser[2, 2] < 0:
+        notices.append(f"ray sensor '{chosen.name}' is mounted upside down: its beams sweep clockwise seen from above")
 
     frictionless = []
     for gazebo in root.findall("gazebo"):
@@ -498,7 +638,14 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
             if _text_number(mu1.text, f"{where} <mu1>", source) == 0 \
                     and _text_number(mu2.text, f"{where} <mu2>", source) == 0:
                 frictionless.append(reference)
+    wheel_bottom_z = 0.5 * (base_T_left[2, 3] + base_T_right[2, 3]) - radius
+    physics = urdf_physics.prepare(root, urdf_model, (left_link, right_link), wheel_bottom_z, tuple(frictionless),
+                                    source)
+    notices += physics.notices
+    frictionless += [link for link in physics.caster_links if link not in frictionless]
 
+    for notice in notices:
+        _warn_once(source, notice)
     return RobotDescription(
         name=root.get("name", "robot"),
         urdf=urdf,
@@ -509,11 +656,18 @@ def parse_urdf(urdf: str, source: str = "<urdf>") -> RobotDescription:
         wheel_radius=radius,
         wheel_separation=separation,
         axle_x=axle_x,
-        laser=laser,
+        laser=spec,
         base_T_laser_3d=base_T_laser,
         frictionless_links=tuple(frictionless),
         footprint_xy=_footprint(urdf_model, base),
-        max_wheel_torque=torque,
+        max_wheel_torque=declared.torque if declared.torque is not None else DEFAULT_WHEEL_TORQUE,
         notices=tuple(notices),
         source=source,
+        wheel_signs=signs,
+        wheel_acceleration=wheel_acceleration,
+        mujoco_urdf=physics.urdf,
+        wheel_bottom_z=float(wheel_bottom_z),
+        lasers=tuple(s.name for s in sensors),
+        caster_links=physics.caster_links,
+        body_radius_m=physics.body_radius_m,
     )

@@ -259,7 +259,8 @@ def _keep_clear_xy(config: RunConfig, world: World) -> np.ndarray:
 def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:
     """Build everything a run needs and check what only the parts together can tell (the
     duration against the laser, a kidnap's target): every fault is found here, before any file."""
-    robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()})
+    robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()},
+                       config.laser)
     preflight.check_duration(config, robot.laser)
     start = None if config.start is None else np.array(config.start, dtype=float)
     changes = (config.world_changes.remove, config.world_changes.add)

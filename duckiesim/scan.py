@@ -26,10 +26,19 @@ class LaserSpec:
     noise_stddev: float
     update_rate: float
     link: str
+    name: str = ""  # the Gazebo sensor's name
+
+    @property
+    def full_turn(self) -> bool:
+        """A fan over the whole circle (0 to 2 pi, say): its two ends are the same direction."""
+        return self.samples > 1 and self.angle_max - self.angle_min >= 2 * np.pi * (1 - 0.5 / self.samples)
 
     @property
     def angle_increment(self) -> float:
-        """Angle between beams: Gazebo spreads `samples` beams with both ends included."""
+        """Angle between beams: Gazebo spreads `samples` beams with both ends included; over a full
+        turn the last beam would repeat the first, so the turn is split into `samples` steps."""
+        if self.full_turn:
+            return 2 * np.pi / self.samples
         return (self.angle_max - self.angle_min) / (self.samples - 1) if self.samples > 1 else 0.0
 
     @property

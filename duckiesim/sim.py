@@ -20,6 +20,9 @@ from duckiesim.lidar import Lidar
 from duckiesim.robot import RobotDescription
 from duckiesim.world import World
 
+SERVO_INTEGRAL_LIMIT = 0.2  # the integral's correction, at most this fraction of the speed (+ 1 rad/s)
+
+
 @dataclass(frozen=True)
 class SensorFrame:
     """What the robot has at one laser instant, and the ground truth beside it."""
@@ -55,7 +58,16 @@ class Simulation:
         self._root_dof = self.model.jnt_dofadr[root_joint]
         self._wheel_qpos = [self.model.jnt_qposadr[world.joint_id(j)]
                             for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
-        self._target = np.zeros(2)
+        self._wheel_signs = np.asarray(robot.wheel_signs, dtype=float)
+        from duckiesim.config import DEFAULT_WHEEL_ACCELERATION
+
+        self.wheel_acceleration = next(a for a in (config.wheel_acceleration, robot.wheel_acceleration,
+                                                   DEFAULT_WHEEL_ACCELERATION) if a is not None)
+        self._target = np.zeros(2)  # wheel joint velocities commanded, rad/s
+        self._ramped = np.zeros(2)  # ... as the acceleration limit lets them follow
+        self._servo_integral = np.zeros(2)
+        self._wheel_dof = [self.model.jnt_dofadr[world.joint_id(j)]
+                           for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
         self._scan_index = 0
         self.odometry.update(*self.wheel_angles())
 
@@ -68,7 +80,7 @@ class Simulation:
         return self.model.opt.timestep
 
     def set_cmd_vel(self, v: float, w: float) -> None:
-        self._target = np.array(self.geometry.wheel_speeds(v, w))
+        self._target = np.array(self.geometry.wheel_speeds(v, w)) * self._wheel_signs
 
     def map_T_base(self) -> np.ndarray:
         """True planar pose of the root link (from qpos: no lag after a step)."""
@@ -84,7 +96,9 @@ class Simulation:
         return v, float(qvel[5])
 
     def wheel_angles(self) -> tuple[float, float]:
-        return float(self.data.qpos[self._wheel_qpos[0]]), float(self.data.qpos[self._wheel_qpos[1]])
+        """(left, right) wheel angles, positive forward (as the encoders count them)."""
+        left, right = self._wheel_signs
+        return left * float(self.data.qpos[self._wheel_qpos[0]]), right * float(self.data.qpos[self._wheel_qpos[1]])
 
     def world_T_laser(self) -> np.ndarray:
         world_T_base = np.eye(4)
@@ -102,16 +116,24 @@ class Simulation:
 
     def advance_to_next_scan(self) -> SensorFrame:
         """Step the physics one laser period and return the scan and odometry at its end."""
-        ctrl = self.data.ctrl
+        ctrl, ramped = self.data.ctrl, self._ramped
         remaining = self.steps_per_scan
-        if np.any(ctrl != self._target):
-            max_change = self.config.wheel_acceleration * self.timestep
-            while remaining and np.any(ctrl != self._target):
-                ctrl[:] = ctrl + np.clip(self._target - ctrl, -max_change, max_change)
+        if np.any(ramped != self._target):
+            max_change = self.wheel_acceleration * self.timestep
+            while remaining and np.any(ramped != self._target):
+                ramped += np.clip(self._target - ramped, -max_change, max_change)
+                ctrl[:] = ramped + self._servo_integral
                 mujoco.mj_step(self.model, self.data)
                 remaining -= 1
         if remaining:
             mujoco.mj_step(self.model, self.data, remaining)  # at the target: no ramp to apply
+        # The servos' integral action, once a scan: a load (the yaw moment of a centre of mass off
+        # the axle, which a free-swivelling caster cannot take) costs a velocity servo a steady
+        # error of load / kv; a motor controller's integrator removes it, as this does.
+        error = ramped - self.data.qvel[self._wheel_dof]
+        limit = SERVO_INTEGRAL_LIMIT * (np.abs(ramped) + 1.0)
+        self._servo_integral = np.clip(self._servo_integral + error, -limit, limit)
+        ctrl[:] = ramped + self._servo_integral
         self._scan_index += 1
         mujoco.mj_kinematics(self.model, self.data)  # xpos/xmat lag qpos by one step otherwise
         world_T_laser = self.world_T_laser()

@@ -22,7 +22,11 @@ from duckiesim.robot import RobotDescription
 
 ROBOT_GEOM_GROUP = 5
 MIN_TIMESTEP_S = 1e-5  # a world's physics step: smaller ones make a scan cost millions of steps
-WHEEL_VELOCITY_GAIN = 20.0  # N m s / rad: stiff enough to hold a target speed under the load
+# The wheels' velocity servos: kv = bandwidth x the robot's mass x wheel radius^2 (the inertia the
+# wheel drives through the floor), so a 1 kg robot on 33 mm wheels gets a servo as soft as its
+# size needs (a fixed 20 N m s/rad made such a robot hop and pitch 40 degrees; mybot, 15.7 kg on
+# 0.1 m wheels, tracks within 1 mm at any kv from 2 to 20).
+WHEEL_SERVO_BANDWIDTH = 25.0  # 1/s
 
 
 @dataclass(frozen=True)
@@ -185,15 +189,16 @@ def _spawn_pose(spec: mujoco.MjSpec) -> np.ndarray:
     return np.array([site.pos[0], site.pos[1], se2.wrap_angle(yaw)])
 
 
-def _robot_spec(robot: RobotDescription) -> mujoco.MjSpec:
-    """The robot as an MjSpec; compiled alone first, so that its faults (a missing mesh, a bad
-    inertia) are blamed on its description, not on the world it is put in."""
+def _robot_spec(robot: RobotDescription) -> tuple[mujoco.MjSpec, float]:
+    """The robot as an MjSpec, and its mass; compiled alone first, so that its faults (a missing
+    mesh, a bad inertia) are blamed on its description, not on the world it is put in."""
     from duckiesim.errors import RobotDescriptionError
 
     where = robot.source or f"robot '{robot.name}'"
+    urdf = robot.mujoco_urdf or robot.urdf
     try:
-        mujoco.MjSpec.from_string(robot.urdf).compile()
-        spec = mujoco.MjSpec.from_string(robot.urdf)
+        mass = float(mujoco.MjSpec.from_string(urdf).compile().body_mass.sum())
+        spec = mujoco.MjSpec.from_string(urdf)
     except Exception as error:
         raise RobotDescriptionError(f"{where}: MuJoCo rejects the robot: {_first_line(error)}") from None
     spec.compiler.fusestatic = True
@@ -219,7 +224,7 @@ def _robot_spec(robot: RobotDescription) -> mujoco.MjSpec:
                 geom.friction = [0.0, 0.0, 0.0]
                 geom.condim = 1
                 geom.priority = 1
-    return spec
+    return spec, mass
 
 
 def _first_line(error: BaseException) -> str:
@@ -292,16 +297,22 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
     if not any(g.type == mujoco.mjtGeom.mjGEOM_PLANE for g in spec.worldbody.geoms):
         spec.worldbody.add_geom(name="duckiesim_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
     prefix = f"{robot.name}/"
-    frame = spec.worldbody.add_frame(pos=[map_T_base[0], map_T_base[1], 0.0],
+    # the root link where the wheels stand on the floor (z = 0), wherever the description puts it
+    frame = spec.worldbody.add_frame(pos=[map_T_base[0], map_T_base[1], -robot.wheel_bottom_z],
                                      quat=[np.cos(map_T_base[2] / 2), 0, 0, np.sin(map_T_base[2] / 2)])
-    spec.attach(_robot_spec(robot), frame=frame, prefix=prefix)
+    robot_spec, robot_mass = _robot_spec(robot)
+    spec.attach(robot_spec, frame=frame, prefix=prefix)
+    servo_gain = WHEEL_SERVO_BANDWIDTH * robot_mass * robot.wheel_radius ** 2
     for joint in (robot.left_wheel_joint, robot.right_wheel_joint):
         actuator = spec.add_actuator(name=f"{prefix}{joint}_velocity", target=f"{prefix}{joint}",
                                      trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        actuator.set_to_velocity(kv=WHEEL_VELOCITY_GAIN)
+        actuator.set_to_velocity(kv=servo_gain)
         actuator.forcelimited = True
         actuator.forcerange = [-robot.max_wheel_torque, robot.max_wheel_torque]
     spec.option.timestep = min(spec.option.timestep, 0.002)
+    # The velocity servos' damping (kv) taken implicitly: on a light wheel (a 30 g tyre, 2e-5 kg m^2)
+    # the explicit Euler step is unstable at any kv that holds the speed under load.
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     try:
         model = spec.compile()
     except Exception as error:

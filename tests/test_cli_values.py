@@ -117,8 +117,8 @@ def test_a_robot_whose_plugin_disagrees_still_warns(tmp_path, caplog):
     caplog.set_level(logging.WARNING, logger="duckiesim.robot")
     robot = load_robot(copy / "mybot.xacro")
     joined = " ".join(robot.notices)
-    assert "wheelSeparation 0.4" in joined and "gives 0.3" in joined
-    assert "wheelDiameter 0.1" in joined and "gives 0.2" in joined
+    assert "wheel separation of 0.4 m" in joined and "gives 0.3" in joined
+    assert "wheel diameter of 0.1 m" in joined and "gives 0.2" in joined
     warnings = _robot_warnings(caplog)
     assert len(warnings) == 2 and all(str(copy / "mybot.xacro") in w and "using the geometry" in w for w in warnings)
     # the geometry wins

@@ -215,7 +215,7 @@ for arg, expect in (("samples=nan", "<samples> must be finite"),
                     ("laser_rate=inf", "<update_rate> must be finite"),
                     ("laser_stddev=nan", "<stddev> must be finite"), ("laser_stddev=-1", "noise <stddev> -1 must be in"),
                     ("laser_stddev=1e9", "noise <stddev> 1e+09 must be in [0, 30] m")):
-    case(C, f"--arg {arg}", ["run", "--arg", arg, *FAST, *OUT], f"mybot.xacro: ray sensor on 'hokuyo': {expect}")
+    case(C, f"--arg {arg}", ["run", "--arg", arg, *FAST, *OUT], f"mybot.xacro: ray sensor 'head_hokuyo_sensor' on 'hokuyo': {expect}")
 case(C, "--arg without a name", ["run", "--arg", "=5", *FAST, *OUT], "expected NAME=VALUE")
 case(C, "--arg without a value", ["run", "--arg", "samples", *FAST, *OUT], "expected NAME=VALUE")
 case(C, "--package to a missing folder", ["run", "--package", "mybot={tmp}/gone", *FAST, *OUT],
@@ -346,7 +346,7 @@ case(F, "map config bad", ["map", "--config", "{tmp}/c.yaml", "--out", "{tmp}/m"
 
 # --- robot descriptions ---------------------------------------------------------------------------
 R = "robot"
-RAY = "ray sensor on 'hokuyo'"
+RAY = "ray sensor 'head_hokuyo_sensor' on 'hokuyo'"
 for name, replacements, expect in (
         ("samples nan", [("<samples>720", "<samples>nan")], f"{RAY}: <samples> must be finite, not 'nan'"),
         ("samples text", [("<samples>720", "<samples>many")], f"{RAY}: <samples> is not a number: 'many'"),
@@ -391,11 +391,24 @@ for name, replacements, expect in (
         ("friction text", [("<mu1>0.0</mu1>", "<mu1>slippery</mu1>")], "<gazebo reference='caster_wheel'> <mu1> is not a number"),
         ("no ray sensor", [('type="ray"', 'type="camera"')], "r.urdf: no Gazebo ray sensor"),
         ("sensor on a missing link", [('<gazebo reference="hokuyo">', '<gazebo reference="nolink">')],
-         "ray sensor references unknown link 'nolink'"),
+         "ray sensor 'head_hokuyo_sensor' references unknown link 'nolink'"),
         ("diff drive joint missing", [("<leftJoint>left_wheel_hinge", "<leftJoint>nohinge")],
-         "diff-drive left joint 'nohinge' is not a continuous joint"),
+         "diff-drive left joint 'nohinge' is not a joint of the URDF"),
         ("missing collision mesh", [('<box size="0.1 0.1 0.1"/>', '<mesh filename="/nonexistent/hokuyo.stl"/>')],
-         "r.urdf: MuJoCo rejects the robot")):
+         "r.urdf: link 'hokuyo': collision mesh /nonexistent/hokuyo.stl not found"),
+        ("wheel joint not continuous", [('<joint name="left_wheel_hinge" type="continuous">',
+                                         '<joint name="left_wheel_hinge" type="revolute">')],
+         "r.urdf: joint 'left_wheel_hinge' (diff-drive left wheel) is revolute, not continuous"),
+        ("laser of 0 samples", [("<samples>720</samples>", "<samples>0</samples>")],
+         "r.urdf: ray sensor 'head_hokuyo_sensor' on 'hokuyo': <samples> must be a whole number in [1, 100,000], not 0"),
+        ("laser of 10^6 samples", [("<samples>720</samples>", "<samples>1000000</samples>")],
+         "r.urdf: ray sensor 'head_hokuyo_sensor' on 'hokuyo': <samples> must be a whole number in [1, 100,000]"),
+        ("wheel axis along x", [('<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="0 1 0"/>', '<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="1 0 0"/>')],
+         "r.urdf: joint 'left_wheel_hinge': its axis points (1.00, 0.00, 0.00) in 'footprint', not across the robot"),
+        ("wheel axis zero", [('<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="0 1 0"/>', '<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="0 0 0"/>')],
+         "r.urdf: joint 'left_wheel_hinge': <axis xyz> must not be zero"),
+        ("laser tilted", [('<origin rpy="0 0 0" xyz="0.15 0 0.1"/>', '<origin rpy="0 0.5 0" xyz="0.15 0 0.1"/>')],
+         "r.urdf: ray sensor 'head_hokuyo_sensor' is tilted 29 degrees from the floor's plane")):
     case(R, name, RUN_ROBOT, expect, {"r.urdf": robot(*replacements)})
 case(R, "urdf command: samples nan", URDF_ROBOT, f"{RAY}: <samples> must be finite",
      {"r.urdf": robot(("<samples>720", "<samples>nan"))})
@@ -584,7 +597,7 @@ for name, variants, expect in (
         ("second variant's world is missing", "[{name: a}, {name: b, run: {world: nosuch}}]",
          "s.yaml: variant 'b', seed 0: unknown world 'nosuch'"),
         ("last variant's robot arg", "[{name: a}, {name: b}, {name: c, run: {robot_args: {samples: '0'}}}]",
-         "variant 'c', seed 0: {ROOT}/models/mybot/mybot.xacro: ray sensor on 'hokuyo': <samples> must be a whole"),
+         "variant 'c', seed 0: {ROOT}/models/mybot/mybot.xacro: ray sensor 'head_hokuyo_sensor' on 'hokuyo': <samples> must be a whole"),
         ("variant start in an obstacle", "[{name: a}, {name: b, run: {start: [2.6, 2.4, 0]}}]",
          "variant 'b', seed 0: {ROOT}/worlds/default.xml: start 2.6,2.4,0 puts the robot inside obstacle 'box_ne'"),
         ("variant duration below a scan", "[{name: a}, {name: b, run: {duration: 0.001}}]",
