@@ -57,3 +57,26 @@ def check_map(config: RunConfig, driver=None) -> None:
     check_duration(config, setup.robot.laser)
     grid_extent(setup, config.mapping)
     check_returns(config, setup.robot.laser, config.mapping)
+
+
+def route_clearance_warning(world, robot, path_map, trajectory: str) -> str | None:
+    """A warning when the route passes closer to the world's obstacles than the robot's body
+    reaches from its root link (its collision geometry, ``robot.body_radius_m``): a bigger robot
+    than the route was drawn for touches the walls."""
+    import numpy as np
+
+    from duckiesim.maps import signed_distance
+    from duckiesim.world import obstacle_shapes
+
+    if path_map is None or not len(path_map) or not world.obstacles or not robot.body_radius_m > 0:
+        return None
+    polygons, circles = obstacle_shapes(world.obstacles)
+    distances = signed_distance(np.asarray(path_map, dtype=float), polygons, circles)
+    closest = int(np.argmin(distances))
+    needed = robot.body_radius_m
+    if distances[closest] >= needed:
+        return None
+    x, y = path_map[closest]
+    return (f"trajectory '{trajectory}' passes {max(distances[closest], 0.0):.2f} m from an obstacle at ({x:.2f}, "
+            f"{y:.2f}) in {world.source}; robot '{robot.name}' reaches {robot.body_radius_m:.2f} m from its "
+            f"{robot.root_link}: it will touch it (a route with more room, or another start)")

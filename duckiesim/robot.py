@@ -171,8 +171,8 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
 
     def resolve(match: re.Match) -> str:
         package = match.group(1)
-        if package not in packages:
-            raise RobotDescriptionError(f"{path}: unknown package '{package}' in package://{package}/")
+        if package not in packages:  # kept: a visual's mesh is never read; a collision's says so (urdf_physics)
+            return match.group(0)
         return str(Path(packages[package]).resolve()) + "/"
 
     return _PACKAGE_URI.sub(resolve, urdf)

@@ -281,6 +281,9 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
         driver = make_driver(config.trajectory, world.spawn_map_T_base, world.routes, world.source)
         if start_index is not None:
             driver.resume_at(start_index)
+    warning = preflight.route_clearance_warning(world, robot, _route_xy(driver), config.trajectory)
+    if warning is not None:
+        logging.getLogger(__name__).warning("%s", warning)
     if config.world_changes.drawn:  # random clutter and removals, kept off the route
         world = build_world(robot, config.world, start, *draw_world_changes(
             world, config.world_changes, config.seed, _route_xy(driver), _keep_clear_xy(config, world)))

@@ -83,14 +83,23 @@ def _mesh_path(mesh: ET.Element) -> Path:
 
 def _readable_mesh(link: ET.Element, collision: ET.Element, name: str, source: str, notices: list[str]) -> bool:
     """False if the collision is a mesh nothing can read (it is dropped); a mesh MuJoCo cannot
-    read but trimesh can becomes its bounding box."""
+    read but can be measured becomes its bounding box. The file name is made absolute (a
+    relative one is the description's folder's, a ``file://`` URI its path)."""
     geometry = collision.find("geometry")
     mesh = geometry.find("mesh") if geometry is not None else None
     if mesh is None:
         return True
+    filename = (mesh.get("filename") or "").strip()
+    if filename.startswith("package://"):
+        package = filename[len("package://"):].split("/", 1)[0]
+        raise RobotDescriptionError(f"{source}: link '{name}': collision mesh {filename}: unknown package "
+                                    f"'{package}' (pass --package {package}=DIR)")
     path = _mesh_path(mesh)
+    if not path.is_absolute() and str(path) and Path(source).parent.joinpath(path).is_file():
+        path = Path(source).parent.joinpath(path)
     if not path.is_file():
         raise RobotDescriptionError(f"{source}: link '{name}': collision mesh {str(path) or '(no filename)'} not found")
+    mesh.set("filename", str(path.resolve()))
     if path.suffix.lower() in MUJOCO_MESH_SUFFIXES:
         return True
     low_high = _mesh_bounds(path)
@@ -112,12 +121,16 @@ def _readable_mesh(link: ET.Element, collision: ET.Element, name: str, source: s
     origin.set("xyz", " ".join(f"{v:.9g}" for v in centre))
     geometry.remove(mesh)
     ET.SubElement(geometry, "box", size=" ".join(f"{max(v, 1e-4):.9g}" for v in high - low))
-    notices.append(f"link '{name}': collision mesh {path.name} is in a format MuJoCo cannot read: its bounding box "
+    notices.append(f"link '{name}': collision mesh {path.name} is in a format MuJoCo cannot read (it reads "
+                   f"{', '.join(MUJOCO_MESH_SUFFIXES)}): its bounding box "
                    f"({' x '.join(f'{v:.3g}' for v in high - low)} m) instead")
     return True
 
 
 def _mesh_bounds(path: Path):
+    """(low, high) corners of a mesh file's vertices, or None if it cannot be read."""
+    if path.suffix.lower() == ".dae":
+        return _collada_bounds(path)
     try:
         import trimesh
 
@@ -126,6 +139,27 @@ def _mesh_bounds(path: Path):
     except Exception:  # trimesh raises many kinds for formats it lacks a reader for
         return None
     return (bounds[0], bounds[1]) if bounds.shape == (2, 3) and np.isfinite(bounds).all() else None
+
+
+def _collada_bounds(path: Path):
+    """COLLADA without a COLLADA reader: the vertex positions' float arrays (node transforms are
+    not applied: a bounding box of the parts as modelled), in the file's unit."""
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return None
+    namespace = root.tag[:root.tag.index("}") + 1] if root.tag.startswith("{") else ""
+    unit = root.find(f"{namespace}asset/{namespace}unit")
+    try:
+        scale = float(unit.get("meter", "1")) if unit is not None else 1.0
+        arrays = [np.array(element.text.split(), dtype=float) for element in root.iter(f"{namespace}float_array")
+                  if "position" in (element.get("id") or "").lower() and element.text]
+    except ValueError:
+        return None
+    points = np.concatenate([a[: len(a) // 3 * 3].reshape(-1, 3) for a in arrays]) * scale if arrays else np.zeros((0, 3))
+    if not len(points) or not np.isfinite(points).all():
+        return None
+    return points.min(axis=0), points.max(axis=0)
 
 
 def _origin_matrix(element: ET.Element) -> np.ndarray:
@@ -190,7 +224,7 @@ def _fix_inertia(link: ET.Element, name: str, moves: bool, source: str, notices:
     order = np.argsort(fixed)
     a, b, c = fixed[order]
     if a + b < c * (1 - 1e-9):  # raise the two smaller moments just enough (MuJoCo checks A + B >= C)
-        lift = (c - a - b) / 2
+        lift = (c * (1 + 1e-5) - a - b) / 2
         fixed[order[0]] += lift
         fixed[order[1]] += lift
     if np.allclose(fixed, moments, rtol=1e-9, atol=0):

@@ -97,6 +97,12 @@
     </inertial>
   </link>
 
+  <transmission name="wheel_left_transmission">
+    <type>transmission_interface/SimpleTransmission</type>
+    <joint name="wheel_left_joint"><hardwareInterface>hardware_interface/VelocityJointInterface</hardwareInterface></joint>
+    <actuator name="wheel_left_motor"><mechanicalReduction>1</mechanicalReduction></actuator>
+  </transmission>
+
   <joint name="caster_back_joint" type="fixed">
     <parent link="base_link"/>
     <child link="caster_back_link"/>

@@ -3,7 +3,7 @@
      with gazebo_ros 2): base_link at the axle with base_footprint below it, wheels on unrotated
      joints with the collision cylinder rotated in the link, the right wheel's axis pointing to -y,
      a chassis inertia Gazebo accepts and MuJoCo does not (A + B < C), duplicate collision names,
-     a COLLADA visual, a massless laser mount, a sphere caster made frictionless by mu1 = mu2 = 0,
+     a COLLADA visual, a massless laser mount with a COLLADA collision, a ros2_control block, a sphere caster made frictionless by mu1 = mu2 = 0,
      ROS 2 diff-drive tags and a gpu_ray 270-degree laser with a <pose> inside its link. -->
 <robot name="ros2_bot" xmlns:xacro="http://www.ros.org/wiki/xacro">
   <xacro:arg name="laser_rate" default="40"/>
@@ -84,7 +84,11 @@
     <child link="laser_mount"/>
     <origin xyz="0.08 0 0.09" rpy="0 0 0"/>
   </joint>
-  <link name="laser_mount"/>
+  <link name="laser_mount">
+    <collision>
+      <geometry><mesh filename="package://ros2_bot_description/meshes/shell.dae" scale="0.2 0.2 0.2"/></geometry>
+    </collision>
+  </link>
   <joint name="laser_joint" type="fixed">
     <parent link="laser_mount"/>
     <child link="laser_frame"/>
@@ -99,6 +103,22 @@
       <inertia ixx="7e-5" ixy="0" ixz="0" iyy="7e-5" iyz="0" izz="9e-5"/>
     </inertial>
   </link>
+
+  <ros2_control name="GazeboSystem" type="system">
+    <hardware>
+      <plugin>gazebo_ros2_control/GazeboSystem</plugin>
+    </hardware>
+    <joint name="left_wheel_joint">
+      <command_interface name="velocity"><param name="min">-10</param><param name="max">10</param></command_interface>
+      <state_interface name="velocity"/>
+      <state_interface name="position"/>
+    </joint>
+    <joint name="right_wheel_joint">
+      <command_interface name="velocity"><param name="min">-10</param><param name="max">10</param></command_interface>
+      <state_interface name="velocity"/>
+      <state_interface name="position"/>
+    </joint>
+  </ros2_control>
 
   <gazebo reference="caster">
     <mu1>0.0</mu1>
