@@ -98,6 +98,7 @@ class _MapBuilder:
     def __init__(self, setup, config: MappingConfig):
         robot, start = setup.robot, setup.world.spawn_map_T_base
         self.config, self.laser, self.base_T_laser = config, robot.laser, robot.base_T_laser
+        self.beam_angles = robot.beam_angles
         x0, y0, first_col, first_row, cols, rows = grid_extent(setup, config)
         res = config.resolution
         self.lattice = (x0, y0, first_col, first_row)
@@ -115,20 +116,20 @@ class _MapBuilder:
         beams = slice(None, None, config.beam_stride)
         began = time.perf_counter()
         if config.poses == "slam":
-            map_T_base = self.front_end.step(frame.odom_T_base, scan_to_points(frame.ranges[beams], laser.angles[beams]))
+            map_T_base = self.front_end.step(frame.odom_T_base, scan_to_points(frame.ranges[beams], self.beam_angles[beams]))
         else:
             map_T_base = frame.map_T_base
         middle = time.perf_counter()
         # Grazing returns from far away smear walls: beyond the mapping range, clear only.
         within = np.where(frame.ranges > config.max_mapping_range, np.inf, frame.ranges)
-        mapped = shadow_filter(within, laser.angles, config.shadow_min_angle_deg)
-        self.mapper.integrate(se2.compose(map_T_base, self.base_T_laser), mapped, laser.angles,
+        mapped = shadow_filter(within, self.beam_angles, config.shadow_min_angle_deg)
+        self.mapper.integrate(se2.compose(map_T_base, self.base_T_laser), mapped, self.beam_angles,
                               laser.range_max, laser.range_min)
         self.grid_seconds += time.perf_counter() - middle
         self.front_end_seconds += middle - began
         # appended last and together: an interrupt leaves the lists the same length
-        hits = se2.transform_points(frame.map_T_laser, scan_to_points(mapped, laser.angles))
-        grazing_hits = se2.transform_points(frame.map_T_laser, scan_to_points(within, laser.angles))
+        hits = se2.transform_points(frame.map_T_laser, scan_to_points(mapped, self.beam_angles))
+        grazing_hits = se2.transform_points(frame.map_T_laser, scan_to_points(within, self.beam_angles))
         self.stamps.append(frame.stamp)
         self.estimated.append(map_T_base)
         self.truth.append(frame.map_T_base)

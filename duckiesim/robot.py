@@ -67,6 +67,17 @@ class RobotDescription:
         """Planar (x, y, yaw) extrinsic of the laser."""
         return se2.from_matrix(self.base_T_laser_3d)
 
+    @property
+    def laser_mirrored(self) -> bool:
+        """Mounted upside down: its beams sweep clockwise seen from above."""
+        return bool(self.base_T_laser_3d[2, 2] < 0)
+
+    @property
+    def beam_angles(self) -> np.ndarray:
+        """The beams' angles in the planar laser frame (``base_T_laser``): the spec's, negated for a
+        laser mounted upside down."""
+        return -self.laser.angles if self.laser_mirrored else self.laser.angles
+
 
 @contextlib.contextmanager
 def _xacro_packages(packages: dict[str, Path]):
@@ -272,9 +283,19 @@ def _choose_laser(sensors: list[_RaySensor], laser: str | None, source: str) -> 
         if not chosen:
             raise RobotDescriptionError(f"{source}: no laser named '{laser}' (--laser); it has: {', '.join(names)}")
         return chosen[0], []
-    if len(sensors) > 1:
-        return sensors[0], [f"{len(sensors)} lasers ({', '.join(names)}): using '{sensors[0].name}' "
-                            f"(--laser NAME to choose)"]
+    if len(sensors) > 1:  # the one with the most beams: a planar laser, not a one-beam range finder
+        def beams(sensor):
+            samples = sensor.element.find("ray/scan/horizontal/samples")
+            if samples is None:
+                samples = sensor.element.find("lidar/scan/horizontal/samples")
+            try:
+                return float(samples.text)
+            except (AttributeError, TypeError, ValueError):
+                return 0.0  # its own reading says what is wrong with it, if it is chosen
+
+        chosen = max(sensors, key=beams)
+        return chosen, [f"{len(sensors)} lasers ({', '.join(names)}): using '{chosen.name}', the one with the "
+                        f"most beams (--laser NAME to choose)"]
     return sensors[0], []
 
 

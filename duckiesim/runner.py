@@ -292,7 +292,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     if any(isinstance(event, KidnapEvent) and event.to is None for event in events) \
             and not isinstance(driver, RouteDriver):
         raise ConfigError("a random kidnap needs a scripted trajectory")
-    sensor = SensorDescription.from_laser(robot.laser, robot.base_T_laser)
+    sensor = SensorDescription.from_laser(robot.laser, robot.base_T_laser, robot.laser_mirrored)
     built, name, localization_map = build_localizer(config, robot, world, sensor, rng, localizer)
     return Setup(config, robot, world, simulation, driver, sensor, built, name, localization_map, events)
 

@@ -202,7 +202,7 @@ class RerunViz:
                                   ("consistency/chi2_99", "chi2 99%", [150, 150, 150])):
             stream.log(path, rr.SeriesLines(names=name, colors=[color]), static=True)
         self._footprint = robot.footprint_xy
-        self._angles = robot.laser.angles
+        self._angles = robot.beam_angles
         self._base_T_laser = robot.base_T_laser
         self._start = world.spawn_map_T_base
 

@@ -34,6 +34,7 @@ class Fixture:
     full_turn: bool = False
     laser_xyz: tuple = ()
     laser_yaw: float = 0.0
+    mirrored: bool = False  # mounted upside down
 
 
 def _fixture(name, package, xacro, **values):
@@ -49,7 +50,7 @@ FIXTURES = [
     _fixture("gz_bot front", "gz_bot_description", "gz_bot.urdf.xacro", radius=0.08, separation=0.42,
              samples=720, full_turn=True, laser_xyz=(0.18, 0.0, 0.21)),
     _fixture("gz_bot rear", "gz_bot_description", "gz_bot.urdf.xacro", laser="rear_lidar", radius=0.08,
-             separation=0.42, samples=181, laser_xyz=(-0.22, 0.0, 0.2), laser_yaw=math.pi),
+             separation=0.42, samples=181, laser_xyz=(-0.22, 0.0, 0.2), laser_yaw=math.pi, mirrored=True),
 ]
 IDS = [f.name for f in FIXTURES]
 
@@ -94,6 +95,7 @@ def test_reads_what_the_description_says(robot_fixture):
     assert laser.samples == fixture.samples and laser.full_turn == fixture.full_turn
     np.testing.assert_allclose(robot.base_T_laser_3d[:3, 3], fixture.laser_xyz, atol=2e-3)
     assert abs(se2.wrap_angle(robot.base_T_laser[2] - fixture.laser_yaw)) < 1e-6
+    assert robot.laser_mirrored == fixture.mirrored
     directions = np.mod(laser.angles, 2 * np.pi)
     gaps = np.diff(np.sort(directions))
     assert gaps.min() > 0.5 * laser.angle_increment  # no beam repeats another's direction
@@ -154,7 +156,7 @@ def test_the_laser_matches_analytic_ray_casting(robot_fixture, tmp_path_factory)
     laser = robot.laser
     map_T_laser = se2.compose(simulation.map_T_base(), robot.base_T_laser)
     np.testing.assert_allclose(simulation.map_T_base()[:2], start[:2], atol=1e-3)
-    expected = _hand_ranges(map_T_laser, laser.angles, robot.base_T_laser_3d[2, 2] < 0)
+    expected = _hand_ranges(map_T_laser, laser.angles, mirrored=fixture.mirrored)
     scans = np.array([simulation.lidar.scan(simulation.data, simulation.world_T_laser()) for _ in range(40)],
                      dtype=float)
     sigma = laser.noise_stddev
@@ -183,3 +185,44 @@ def test_ekf_icp_localizes_it_on_the_default_world(robot_fixture, tmp_path_facto
     metrics = result.metrics
     assert metrics["ate_rmse_m"] <= 0.01, {k: v for k, v in metrics.items() if "ate" in k or "nees" in k}
     assert 1.0 <= metrics["nees_mean"] <= 6.0 and metrics["health_lost_s"] == 0
+
+
+def test_a_route_too_tight_for_a_bigger_robot_says_so_before_the_run(tmp_path, caplog):
+    from duckiesim.robot import expand_xacro
+    from duckiesim.runner import prepare
+
+    urdf = expand_xacro(resources.default_robot())
+    chassis = '<box size="0.4 0.2 0.1"/>'
+    assert urdf.count(chassis) == 2  # collision and visual
+    big = tmp_path / "big.urdf"
+    big.write_text(urdf.replace(chassis, '<box size="1.3 1.0 0.1"/>'))
+    caplog.set_level("WARNING", logger="duckiesim.runner")
+    setup = prepare(RunConfig(robot=str(big), trajectory="explore", duration=1.0, localizer="none"))
+    assert setup.robot.body_radius_m == pytest.approx(math.hypot(0.65, 0.5), abs=1e-6)  # the chassis' corner
+    warnings = [r.getMessage() for r in caplog.records if "trajectory 'explore' passes" in r.getMessage()]
+    assert len(warnings) == 1 and "reaches 0.82 m" in warnings[0]
+    caplog.clear()
+    prepare(RunConfig(trajectory="explore", duration=1.0, localizer="none"))  # mybot fits the route it was drawn for
+    assert not [r for r in caplog.records if "passes" in r.getMessage()]
+
+
+def test_robots_prints_what_was_read_and_fixed(capsys):
+    from duckiesim.cli import main
+
+    ros2 = FIXTURES[2]
+    assert main(["robots", str(ros2.xacro), "--package", f"ros2_bot_description={ROBOTS / 'ros2_bot_description'}"]) == 0
+    text = capsys.readouterr().out
+    assert "ros2_bot (" in text and "radius 0.0500 m, separation 0.2800 m" in text
+    assert "right right_wheel_joint - (reversed)" in text
+    assert "'utm_laser' on laser_frame: 1081 beams over -135.0..135.0 deg, 0.250 deg apart, 40 Hz, 0.1-30 m" in text
+    assert "link 'base_link': inertia's principal moments (0.01, 0.02, 0.06)" in text  # what was fixed, and why
+    assert "shell.dae is in a format MuJoCo cannot read" in text
+    gz = FIXTURES[3]
+    package = f"gz_bot_description={ROBOTS / 'gz_bot_description'}"
+    assert main(["urdf", str(gz.xacro), "--package", package, "--summary", "--laser", "rear_lidar"]) == 0
+    text = capsys.readouterr().out
+    assert "'rear_lidar' on rear_lidar_link: 181 beams" in text and "other lasers  front_lidar" in text
+    assert main(["robots", str(gz.xacro), "--package", package, "--laser", "side_lidar"]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert error == [f"duckiesim: error: {gz.xacro}: no laser named 'side_lidar' (--laser); it has: front_lidar (on "
+                     f"front_lidar_link), rear_lidar (on rear_lidar_link)"]

@@ -34,9 +34,11 @@ class SensorDescription:
         return len(self.angles)
 
     @staticmethod
-    def from_laser(laser, base_T_laser) -> "SensorDescription":
-        """From a ``scan.LaserSpec`` and the planar extrinsic."""
-        return SensorDescription(np.asarray(laser.angles, dtype=float), float(laser.range_min),
+    def from_laser(laser, base_T_laser, mirrored: bool = False) -> "SensorDescription":
+        """From a ``scan.LaserSpec`` and the planar extrinsic; ``mirrored``: mounted upside down
+        (its beams sweep clockwise in the planar frame)."""
+        angles = np.asarray(laser.angles, dtype=float)
+        return SensorDescription(-angles if mirrored else angles, float(laser.range_min),
                                  float(laser.range_max), float(laser.noise_stddev), float(laser.period),
                                  np.asarray(base_T_laser, dtype=float))
 

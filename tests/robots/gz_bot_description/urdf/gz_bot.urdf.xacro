@@ -2,7 +2,7 @@
 <!-- Written for duckiesim's tests in the conventions of Gazebo Sim (gz) robot descriptions: the
      diff-drive system (gz-sim-diff-drive-system) with wheel_radius and max_linear_acceleration,
      gpu_lidar / lidar sensors with <lidar> blocks, two lasers (a full-turn one from -pi to pi, whose
-     two ends are one direction, and a rear 180-degree one yawed by a degrees pose), an OBJ collision
+     two ends are one direction, and a rear 180-degree one mounted upside down facing back, by a degrees pose), an OBJ collision
      and visual mesh, wheel links without inertial, a root link without inertial. -->
 <robot name="gz_bot" xmlns:xacro="http://www.ros.org/wiki/xacro">
   <xacro:property name="wheel_radius" value="0.08"/>
@@ -136,7 +136,7 @@
 
   <gazebo reference="rear_lidar_link">
     <sensor name="rear_lidar" type="lidar">
-      <pose degrees="true">0 0 0 0 0 180</pose>
+      <pose degrees="true">0 0 0 180 0 180</pose>
       <update_rate>20</update_rate>
       <lidar>
         <scan>
