@@ -335,7 +335,13 @@ def _print_summary(result) -> None:
     if result.out:
         parts.append(f"results in {result.out}")
     print("; ".join(parts), file=sys.stderr)
-    if metrics.get("ended_early") and not result.interrupted:
+    if metrics.get("collisions"):
+        print(f"duckiesim: warning: the robot touched obstacles {metrics['collisions']} time(s), "
+              f"{metrics['collision_s']:.2f} s in all; first '{metrics['first_collision_obstacle']}' at "
+              f"{metrics['first_collision_s']:.2f} s" + ("; the run stopped there (on_collision: stop; continue "
+                                                         "drives on)" if metrics.get("ended_by_collision") else ""),
+              file=sys.stderr)
+    elif metrics.get("ended_early") and not result.interrupted:
         print(f"duckiesim: note: the route ended after {metrics['sim_seconds']:.1f} s of the "
               f"{metrics['requested_seconds']:g} s asked for (a looping route drives on: loop: true)", file=sys.stderr)
 

@@ -176,6 +176,9 @@ class RunConfig:
     random_start: bool = False  # start at a random point of the route (map-frame routes only)
     initial_pose: tuple[float, float, float] | str | None = None  # "unknown": no prior at all
     localizer: str = "ekf-icp"  # a registered name or module:Class (duckiesim/localization/registry.py)
+    # a scripted driver whose robot touches an obstacle: "stop" ends the run there (and says so),
+    # "continue" drives on (a bump test); a person driving always goes on
+    on_collision: str = "stop"
     save_scans: bool = False
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     localization: LocalizerConfig = field(default_factory=LocalizerConfig)  # ekf-icp and ekf-icp-original
@@ -200,6 +203,8 @@ class RunConfig:
         for name in ("robot", "map"):
             if getattr(self, name) is not None and not str(getattr(self, name)).strip():
                 raise ConfigError(f"{name} must name a file, not {show(getattr(self, name))}")
+        if self.on_collision not in ("stop", "continue"):
+            raise ConfigError(f"on_collision must be stop or continue, not {show(self.on_collision)}")
         if self.laser is not None and (not isinstance(self.laser, str) or not self.laser.strip()):
             raise ConfigError(f"laser must name one of the robot's ray sensors, not {show(self.laser)}")
         from duckiesim.localization import registry

@@ -45,7 +45,8 @@ KIDNAP_COLUMNS = ("kidnap_error_before_m", "kidnap_error_peak_m", "kidnap_notice
 CPU_COLUMNS = ("localizer_cpu_ms_median", "localizer_cpu_ms_p95", "localizer_cpu_ms_per_correction_median",
                "localizer_cpu_ms_per_correction_p95", "localizer_cpu_s_per_sim_s", "particles_mean", "peak_rss_mb")
 HEALTH_COLUMNS = ("health_tracking_s", "health_uncertain_s", "health_lost_s", "odometry_drift_fraction",
-                  "odometry_drift_m", "odometry_drift_yaw_deg")
+                  "odometry_drift_m", "odometry_drift_yaw_deg", "collisions", "collision_s",
+                  "first_collision_s")
 NEVER_COLUMNS = ("kidnap_noticed_after_s", "kidnap_recovered_after_s", "localized_after_s")
 # a replay's metrics (replay.summarize_replay); relations_* flatten its relations_estimate
 RELATION_COLUMNS = {"relations_used": "relations_used",

@@ -179,3 +179,14 @@ def cpu_metrics(step_cpu_s, corrected, sim_seconds: float) -> dict:
         figures["localizer_cpu_ms_per_correction_median"] = float(1e3 * np.median(step_cpu_s[corrected]))
         figures["localizer_cpu_ms_per_correction_p95"] = float(1e3 * np.percentile(step_cpu_s[corrected], 95))
     return figures
+
+
+def collision_metrics(stamps: np.ndarray, touching: np.ndarray, period: float, first_obstacle: str = "") -> dict:
+    """Contacts between the robot's body and the world's obstacles (MuJoCo's, ground truth), one
+    flag per scan: how many times a contact began, how long it lasted in all, when the first began."""
+    touching = np.asarray(touching, dtype=bool)
+    onsets = touching & ~np.concatenate([[False], touching[:-1]])
+    first = np.flatnonzero(onsets)
+    return {"collisions": int(onsets.sum()), "collision_s": float(touching.sum() * period),
+            "first_collision_s": float(stamps[first[0]]) if len(first) else None,
+            "first_collision_obstacle": first_obstacle or None}

@@ -157,6 +157,7 @@ class _Frame:
     odom_T_base: np.ndarray
     ranges: np.ndarray
     map_T_laser: np.ndarray | None = None
+    touching: str = ""  # a log knows no contacts
 
 
 @dataclass(frozen=True)

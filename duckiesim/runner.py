@@ -25,12 +25,13 @@ from duckiesim.localization import registry
 from duckiesim.localization.base import (HEALTH_STATES, Drawables, Estimate, LocalizationMap, Localizer,
                                          LocalizerContext, Measurement, SensorDescription)
 from duckiesim.map_source import resolve_localization_map
-from duckiesim.metrics import cpu_metrics, health_metrics, kidnap_metrics, relative_drift, trajectory_metrics
+from duckiesim.metrics import (collision_metrics, cpu_metrics, health_metrics, kidnap_metrics, relative_drift,
+                               trajectory_metrics)
 from duckiesim.robot import RobotDescription, load_robot
 from duckiesim.sim import Simulation
-from duckiesim.trajectories import Driver, RouteDriver, make_driver
+from duckiesim.trajectories import Driver, RouteDriver, bump_driver, make_driver
 from duckiesim.viz import NullViz, Viz
-from duckiesim.world import World, build_world, draw_world_changes
+from duckiesim.world import World, build_world, clear_distance_ahead, draw_world_changes
 
 
 class _Column:
@@ -83,13 +84,17 @@ class RunLog:
         self._columns = {"stamps": _Column(), "map_T_base": _Column((3,)), "odom_T_base": _Column((3,)),
                          "map_T_laser": _Column((3,)), "ranges": _Column((beams,), np.float32),
                          "estimates": _Column((3,)), "covariances": _Column((3, 3)), "corrected": _Column((), bool),
-                         "health": _Column((), np.uint8), "localizer_cpu_s": _Column()}
+                         "health": _Column((), np.uint8), "localizer_cpu_s": _Column(), "touching": _Column((), bool)}
+        self.first_touched = ""  # the first obstacle the robot touched
 
     def append(self, frame, estimate, save_scans: bool, cpu_s: float | None = None) -> None:
         columns = self._columns
         columns["stamps"].append(frame.stamp)
         columns["map_T_base"].append(frame.map_T_base)
         columns["odom_T_base"].append(frame.odom_T_base)
+        columns["touching"].append(bool(frame.touching))
+        if frame.touching and not self.first_touched:
+            self.first_touched = frame.touching
         if save_scans:
             columns["ranges"].append(frame.ranges)
             columns["map_T_laser"].append(frame.map_T_laser)
@@ -277,7 +282,11 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
         start = route_driver.pose_at(start_index)
     world = build_world(robot, config.world, start, *changes)
     preflight.check_kidnap(config, robot)
-    if driver is None:
+    if driver is None and config.trajectory == "bump":
+        if robot.footprint_xy is None:
+            raise ConfigError(f"trajectory bump: robot '{robot.name}' has no box collision to drive into a wall with")
+        driver = bump_driver(clear_distance_ahead(world, robot.footprint_xy, world.spawn_map_T_base))
+    elif driver is None:
         driver = make_driver(config.trajectory, world.spawn_map_T_base, world.routes, world.source)
         if start_index is not None:
             driver.resume_at(start_index)
@@ -315,6 +324,7 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
     viz.log_world(setup.world, setup.robot, localizer.drawables() if localizer is not None else NOTHING_TO_DRAW)
     pending = list(setup.events)
     interrupted = False
+    stop_on_collision = config.on_collision == "stop" and isinstance(driver, RouteDriver)
     wall_start = time.perf_counter()
     bar = tqdm(total=total_scans, unit="scan", delay=2.0, disable=not progress, leave=False,
                desc=f"run {setup.world.name}")
@@ -354,6 +364,8 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
                     break
                 if driver.finished and not driver.keep_running:
                     break
+                if frame.touching and stop_on_collision:
+                    break  # a scripted driver would push on against it: the run ends, and says so
         except KeyboardInterrupt:  # raised by code in the loop (a driver, a callback)
             interrupted = True
         finally:
@@ -364,6 +376,9 @@ def execute(setup: Setup, viz: Viz | None = None, progress: bool = True, realtim
 def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
     config = setup.config
     sim_seconds = float(log.stamps[-1]) if len(log) else 0.0
+    period = setup.robot.laser.period
+    stops_on_collision = config.on_collision == "stop" and isinstance(setup.driver, RouteDriver)
+    collided = stops_on_collision and len(log) > 0 and bool(log.touching[-1])
     metrics = {
         "seed": config.seed,
         "world": setup.world.name,
@@ -371,11 +386,13 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         "scans": len(log.stamps),
         "sim_seconds": sim_seconds,
         "requested_seconds": config.duration,
-        # the driver finished (a route without a loop) before the duration asked for
-        "ended_early": bool(setup.driver.finished and sim_seconds < config.duration - setup.robot.laser.period / 2),
+        # the driver finished (a route without a loop), or the robot hit something, before the duration asked for
+        "ended_early": bool((setup.driver.finished or collided) and sim_seconds < config.duration - period / 2),
+        "ended_by_collision": bool(collided),
         "wall_seconds": wall_seconds,
         "realtime_factor": sim_seconds / wall_seconds if wall_seconds > 0 else None,
     }
+    metrics.update(collision_metrics(np.array(log.stamps), np.array(log.touching), period, log.first_touched))
     if len(log):
         true = np.array(log.map_T_base)
         odom_in_map = np.array(log.odom_T_base)

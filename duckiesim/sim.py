@@ -32,6 +32,7 @@ class SensorFrame:
     odom_T_base: np.ndarray
     map_T_base: np.ndarray  # ground truth
     map_T_laser: np.ndarray  # ground truth, planar
+    touching: str = ""  # ground truth: the obstacle the robot's body touches at this instant ("" none)
 
 
 class Simulation:
@@ -63,6 +64,10 @@ class Simulation:
 
         self.wheel_acceleration = next(a for a in (config.wheel_acceleration, robot.wheel_acceleration,
                                                    DEFAULT_WHEEL_ACCELERATION) if a is not None)
+        from duckiesim.world import ROBOT_GEOM_GROUP
+
+        self._robot_geom = self.model.geom_group == ROBOT_GEOM_GROUP
+        self._floor_geom = self.model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
         self._target = np.zeros(2)  # wheel joint velocities commanded, rad/s
         self._ramped = np.zeros(2)  # ... as the acceleration limit lets them follow
         self._servo_integral = np.zeros(2)
@@ -140,4 +145,20 @@ class Simulation:
         ranges = self.lidar.scan(self.data, world_T_laser)
         odom_T_base = self.odometry.update(*self.wheel_angles(), dt=self.robot.laser.period)
         map_T_laser = se2.from_matrix(world_T_laser)
-        return SensorFrame(self.time, ranges, odom_T_base, self.map_T_base(), map_T_laser)
+        return SensorFrame(self.time, ranges, odom_T_base, self.map_T_base(), map_T_laser, self.touching())
+
+    def touching(self) -> str:
+        """The name of an obstacle (any world geom but the floor) a part of the robot touches now, or
+        "" (MuJoCo's contacts: ground truth of a collision)."""
+        count = self.data.ncon
+        if not count:
+            return ""
+        pairs = self.data.contact.geom[:count]
+        robot = self._robot_geom[pairs]
+        world = ~robot & ~self._floor_geom[pairs]
+        hits = (robot[:, 0] & world[:, 1]) | (robot[:, 1] & world[:, 0])
+        if not hits.any():
+            return ""
+        first = pairs[np.argmax(hits)]
+        other = int(first[1] if robot[np.argmax(hits), 0] else first[0])
+        return mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom {other}"

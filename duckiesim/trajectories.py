@@ -20,7 +20,7 @@ from duckiesim import se2
 from duckiesim.errors import ConfigError
 from duckiesim.limits import MAX_COORDINATE_M, MAX_ROUTE_POINTS
 
-NAMED = ("square", "figure8", "explore")
+NAMED = ("square", "figure8", "explore", "bump")
 
 
 class Driver(Protocol):
@@ -209,6 +209,42 @@ class PurePursuit:
             v = min(v, max(0.05, distance))
         w = float(np.clip(v * curvature, -route.max_turn_rate, route.max_turn_rate))
         return v, w
+
+
+class TimedDriver:
+    """Commands held for set times, whatever happens (a bump test pushes against a wall on purpose:
+    it is not a route, and the run does not stop at the contact)."""
+
+    keep_running = False
+
+    def __init__(self, segments: list[tuple[float, float, float]]):
+        self.segments = [(float(duration), float(v), float(w)) for duration, v, w in segments]
+        self.ends = np.cumsum([duration for duration, _, _ in self.segments])
+        self.finished = False
+
+    def command(self, t: float, map_T_base: np.ndarray) -> tuple[float, float]:
+        index = int(np.searchsorted(self.ends, t, side="right"))
+        if index >= len(self.segments):
+            self.finished = True
+            return 0.0, 0.0
+        return self.segments[index][1], self.segments[index][2]
+
+    def close(self) -> None:
+        pass
+
+
+BUMP_SPEED = 0.2  # m/s, towards the obstacle ahead and back
+BUMP_PUSH_S = 3.0  # pushing against it after the contact
+BUMP_BACK_S = 2.0
+BUMP_RAMP_S = 0.5  # allowance for the wheels' acceleration ramp
+
+
+def bump_driver(clear_ahead_m: float) -> TimedDriver:
+    """Drive straight at the obstacle ``clear_ahead_m`` ahead of the robot's front, push against
+    it for BUMP_PUSH_S while the wheels slip (the odometry runs on, the scans do not), back off,
+    stop."""
+    approach = max(clear_ahead_m, 0.0) / BUMP_SPEED + BUMP_RAMP_S
+    return TimedDriver([(approach + BUMP_PUSH_S, BUMP_SPEED, 0.0), (BUMP_BACK_S, -BUMP_SPEED, 0.0), (1.0, 0.0, 0.0)])
 
 
 def load_route_file(path: Path) -> Route:

@@ -509,3 +509,27 @@ def obstacle_bounds(obstacles: list[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
     extents = [p for p in polygons] + [np.array([[cx - r, cy - r], [cx + r, cy + r]]) for cx, cy, r in circles]
     corners = np.vstack(extents)
     return corners.min(axis=0), corners.max(axis=0)
+
+
+def clear_distance_ahead(world: World, footprint_xy: np.ndarray, map_T_base: np.ndarray, reach_m: float = 20.0,
+                         step_m: float = 0.005) -> float:
+    """How far the robot (its footprint polygon, in the base frame) can drive straight ahead from
+    ``map_T_base`` before it touches an obstacle (``reach_m`` if nothing is in the way)."""
+    from duckiesim.maps import signed_distance
+
+    polygons, circles = obstacle_shapes(world.obstacles)
+    if not polygons and not circles:
+        return reach_m
+    steps = np.arange(0.0, reach_m, step_m)
+    x, y, yaw = map_T_base
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    corners = se2.transform_points(map_T_base, np.asarray(footprint_xy, dtype=float))
+    # the footprint's edges sampled (a wall corner can meet an edge between two corners)
+    edges = np.vstack([corners + t * (np.roll(corners, -1, axis=0) - corners) for t in np.linspace(0, 1, 9)[:-1]])
+    for start in range(0, len(steps), 256):
+        chunk = steps[start:start + 256]
+        points = (edges[None, :, :] + chunk[:, None, None] * heading).reshape(-1, 2)
+        touching = (signed_distance(points, polygons, circles).reshape(len(chunk), -1) <= 0).any(axis=1)
+        if touching.any():
+            return float(chunk[np.argmax(touching)])
+    return reach_m
