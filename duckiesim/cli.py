@@ -65,6 +65,19 @@ def _pose(text: str) -> tuple[float, float, float]:
     return pose
 
 
+def _point(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        point = (float(parts[0]), float(parts[1]))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y (two numbers), got {text!r}") from None
+    if not all(math.isfinite(value) for value in point):
+        raise argparse.ArgumentTypeError(f"expected X,Y (two finite numbers), got {text!r}")
+    return point
+
+
 def _pose_or_unknown(text: str):
     return "unknown" if text == "unknown" else _pose(text)
 
@@ -133,6 +146,8 @@ def _build_parser() -> argparse.ArgumentParser:
     drivers = run.add_mutually_exclusive_group()
     drivers.add_argument("--trajectory", default=None, help="square | figure8 | explore | route | waypoint file")
     drivers.add_argument("--teleop", action="store_const", const=True, default=None, help="drive with the keyboard")
+    drivers.add_argument("--goal", type=_point, default=None, metavar="X,Y",
+                         help="drive to this point on a path planned for the robot")
     run.add_argument("--duration", type=float, default=None, help="simulated seconds (default 60)")
     run.add_argument("--seed", type=int, default=None, help="seed of the run's one random generator")
     run.add_argument("--start", type=_pose, default=None, metavar="X,Y,YAW", help="true start pose")
@@ -265,7 +280,7 @@ def _cmd_robots(args) -> int:
 
 
 RUN_OPTIONS = ("world", "robot", "map", "trajectory", "teleop", "duration", "seed", "start", "localizer",
-               "initial_pose", "save_scans", "laser")
+               "initial_pose", "save_scans", "laser", "goal")
 MAP_DEFAULTS = {"trajectory": "explore", "duration": 120.0}  # a map drives its world's exploration
 
 

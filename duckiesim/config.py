@@ -168,6 +168,7 @@ class RunConfig:
     laser: str | None = None  # of a robot with several ray sensors: this one (sensor or link name)
     map: str | None = None  # ROS map yaml; None: the world's shipped map
     trajectory: str = "figure8"
+    goal: tuple[float, float] | None = None  # drive there on a path planned for the robot (instead of trajectory)
     teleop: bool = False
     duration: float = 60.0
     seed: int = field(default=0, metadata={"range": (0, limits.MAX_SEED),
@@ -203,6 +204,11 @@ class RunConfig:
         for name in ("robot", "map"):
             if getattr(self, name) is not None and not str(getattr(self, name)).strip():
                 raise ConfigError(f"{name} must name a file, not {show(getattr(self, name))}")
+        if self.goal is not None:
+            if self.teleop:
+                raise ConfigError("give either goal or teleop, not both")
+            for label, value in zip(("x", "y"), self.goal):
+                check_number(f"goal {label}", value, -limits.MAX_COORDINATE_M, limits.MAX_COORDINATE_M)
         if self.on_collision not in ("stop", "continue"):
             raise ConfigError(f"on_collision must be stop or continue, not {show(self.on_collision)}")
         if self.laser is not None and (not isinstance(self.laser, str) or not self.laser.strip()):

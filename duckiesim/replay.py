@@ -174,6 +174,10 @@ class _ReplayRobot:
     footprint_xy: np.ndarray = field(default_factory=lambda: np.array(
         [[0.25, 0.0], [-0.2, 0.18], [-0.2, -0.18]]))  # a heading arrow of a Pioneer's size
 
+    @property
+    def beam_angles(self) -> np.ndarray:  # a log's beams are given in the planar laser frame
+        return self.laser.angles
+
 
 @dataclass(frozen=True)
 class _ReplayWorld:

@@ -60,7 +60,21 @@ class RobotDescription:
     wheel_bottom_z: float = 0.0  # the floor's height in the root link's frame (where the wheels touch it)
     lasers: tuple[str, ...] = ()  # every ray sensor's name
     caster_links: tuple[str, ...] = ()  # links other than the wheels that touch the floor
-    body_radius_m: float = 0.0  # the collision geometry's reach from the root link in the plane
+    outline_xy: np.ndarray = field(default=None, repr=False)  # (K, 2) the collision geometry's outline in the plane
+
+    @property
+    def body_radius_m(self) -> float:
+        """How far the collision geometry reaches from the root link, in the plane."""
+        return float(np.hypot(*self.outline_xy.T).max()) if self.outline_xy is not None and len(self.outline_xy) else 0.0
+
+    @property
+    def swept_radius_m(self) -> float:
+        """The radius around the root link that the body stays within while it drives and turns in
+        place (about the axle's midpoint, which need not be the root link)."""
+        if self.outline_xy is None or not len(self.outline_xy):
+            return 0.0
+        about_axle = float(np.hypot(self.outline_xy[:, 0] - self.axle_x, self.outline_xy[:, 1]).max())
+        return max(self.body_radius_m, abs(self.axle_x) + about_axle)
 
     @property
     def base_T_laser(self) -> np.ndarray:
@@ -690,5 +704,5 @@ def parse_urdf(urdf: str, source: str = "<urdf>", laser: str | None = None) -> R
         wheel_bottom_z=float(wheel_bottom_z),
         lasers=tuple(s.name for s in sensors),
         caster_links=physics.caster_links,
-        body_radius_m=physics.body_radius_m,
+        outline_xy=physics.outline_xy,
     )

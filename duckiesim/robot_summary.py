@@ -26,7 +26,8 @@ def summary(robot: RobotDescription) -> str:
         f"  drive         max torque {torque}, wheel acceleration {acceleration}",
         f"  casters       {', '.join(robot.caster_links) or 'none'}"
         + (f"; frictionless: {', '.join(robot.frictionless_links)}" if robot.frictionless_links else ""),
-        f"  body          reaches {robot.body_radius_m:.3f} m from the root link in the plane",
+        f"  body          reaches {robot.body_radius_m:.3f} m from the root link in the plane, {robot.swept_radius_m:.3f} m "
+        f"turning in place",
         f"  laser         '{laser.name}' on {laser.link}: {laser.samples} beams over {span}, "
         f"{math.degrees(laser.angle_increment):.3f} deg apart, {laser.update_rate:g} Hz, {laser.range_min:g}-{laser.range_max:g} m, "
         f"noise {laser.noise_stddev:g} m (mean {laser.noise_mean:g}), resolution {laser.range_resolution:g} m",

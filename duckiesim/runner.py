@@ -261,6 +261,32 @@ def _keep_clear_xy(config: RunConfig, world: World) -> np.ndarray:
     return np.array(points, dtype=float)
 
 
+def planned_driver(world: World, robot: RobotDescription, goal=None):
+    """A path planned for this robot through the world's free space: to ``goal``, or (None) an
+    exploration tour its laser sees the reachable free space from (duckiesim.planner)."""
+    from duckiesim import planner
+    from duckiesim.maps import load_map
+    from duckiesim.trajectories import PurePursuit, Route
+    from duckiesim.world import reference_grid
+
+    grid = load_map(world.source) if Path(world.source).suffix in (".yaml", ".yml") else \
+        reference_grid(world, resolution=planner.PLAN_RESOLUTION_M)
+    start = world.spawn_map_T_base[:2]
+    try:
+        if goal is not None:
+            points = planner.path_to_goal(grid, start, goal, robot.swept_radius_m)
+        else:
+            points = planner.exploration_tour(grid, start, robot.swept_radius_m, robot.laser.range_max)
+    except planner.PlanningError as error:
+        raise ConfigError(f"{'goal' if goal is not None else 'trajectory explore'} in {world.source}: {error}") from None
+    route = Route(waypoints=tuple(map(tuple, points)), loop=False, frame="map")
+    length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
+    logging.getLogger(__name__).info("planned %s: %.1f m, about %.0f s at %g m/s",
+                                     "path to the goal" if goal is not None else "exploration tour", length,
+                                     length / route.speed, route.speed)
+    return PurePursuit(points, route)
+
+
 def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:
     """Build everything a run needs and check what only the parts together can tell (the
     duration against the laser, a kidnap's target): every fault is found here, before any file."""
@@ -282,7 +308,9 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
         start = route_driver.pose_at(start_index)
     world = build_world(robot, config.world, start, *changes)
     preflight.check_kidnap(config, robot)
-    if driver is None and config.trajectory == "bump":
+    if driver is None and (config.goal is not None or (config.trajectory == "explore" and "explore" not in world.routes)):
+        driver = planned_driver(world, robot, config.goal)
+    elif driver is None and config.trajectory == "bump":
         if robot.footprint_xy is None:
             raise ConfigError(f"trajectory bump: robot '{robot.name}' has no box collision to drive into a wall with")
         driver = bump_driver(clear_distance_ahead(world, robot.footprint_xy, world.spawn_map_T_base))

@@ -142,6 +142,10 @@ def square_points(side: float = 2.0) -> np.ndarray:
     return np.array([[0.0, 0.0], [side, 0.0], [side, side], [0.0, side], [0.0, 0.0]])
 
 
+END_TOLERANCE_M = 0.2  # a route without a loop ends this close to its last point (closer, it would circle it)
+END_POINTS = int(END_TOLERANCE_M / DENSIFY_SPACING_M)  # ... once the path's closest point is this near its end
+
+
 class PurePursuit:
     """Follows a polyline at constant speed; turns in place when the target is behind it."""
 
@@ -188,7 +192,8 @@ class PurePursuit:
         ahead = (self._index + np.arange(self._window)) % len(path) if route.loop else \
             np.arange(self._index, min(len(path), self._index + self._window))
         self._index = int(ahead[np.argmin(np.linalg.norm(path[ahead] - position, axis=1))])
-        if not route.loop and self._index >= len(path) - 1 and np.linalg.norm(path[-1] - position) < 0.1:
+        if not route.loop and self._index >= len(path) - 1 - END_POINTS and \
+                np.linalg.norm(path[-1] - position) < END_TOLERANCE_M:
             self.finished = True
             return 0.0, 0.0
         target_index = self._index

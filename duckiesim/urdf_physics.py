@@ -38,7 +38,7 @@ class PreparedUrdf:
     urdf: str
     notices: tuple[str, ...]
     caster_links: tuple[str, ...]
-    body_radius_m: float  # reach of the collision geometry from the root link's origin, in the plane
+    outline_xy: np.ndarray  # (K, 2) points of the collision geometry's outline in the root frame's plane
 
 
 def prepare(root: ET.Element, urdf_model, wheel_links: tuple[str, str], wheel_bottom_z: float,
@@ -49,7 +49,7 @@ def prepare(root: ET.Element, urdf_model, wheel_links: tuple[str, str], wheel_bo
     notices: list[str] = []
     base = urdf_model.base_link
     moving = set(wheel_links) | {joint.child for joint in urdf_model.joint_map.values() if joint.type != "fixed"}
-    casters, reach = [], 0.0
+    casters, outline = [], [np.zeros((0, 2))]
     for link in root.findall("link"):
         name = link.get("name", "")
         for visual in link.findall("visual"):
@@ -64,16 +64,16 @@ def prepare(root: ET.Element, urdf_model, wheel_links: tuple[str, str], wheel_bo
             shape = _collision_shape(collision, base_T_link)
             if shape is None:
                 continue
-            low_z, planar_reach = shape
+            low_z, points_xy = shape
             lowest = min(lowest, low_z)
-            reach = max(reach, planar_reach)
+            outline.append(points_xy)
         if name not in wheel_links and lowest <= wheel_bottom_z + FLOOR_CONTACT_M:
             casters.append(name)
         if name in casters and name not in frictionless:
             notices.append(f"link '{name}' touches the floor ({(lowest - wheel_bottom_z) * 1000:+.1f} mm from the "
                            f"wheels' contact): a caster, made frictionless (a fixed caster drags where a real one rolls)")
         _fix_inertia(link, name, name in moving, source, notices)
-    return PreparedUrdf(ET.tostring(root, encoding="unicode"), tuple(notices), tuple(casters), float(reach))
+    return PreparedUrdf(ET.tostring(root, encoding="unicode"), tuple(notices), tuple(casters), np.vstack(outline))
 
 
 def _mesh_path(mesh: ET.Element) -> Path:
@@ -174,7 +174,7 @@ def _origin_matrix(element: ET.Element) -> np.ndarray:
 
 
 def _collision_shape(collision: ET.Element, base_T_link: np.ndarray):
-    """(lowest z, planar reach from the root origin) of a collision in the root frame, or None."""
+    """(lowest z, (K, 2) outline points in the plane) of a collision in the root frame, or None."""
     geometry = collision.find("geometry")
     if geometry is None:
         return None
@@ -188,7 +188,8 @@ def _collision_shape(collision: ET.Element, base_T_link: np.ndarray):
         corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
     elif shape.tag == "sphere":
         r = float(shape.get("radius", "0"))
-        return centre[2] - r, float(np.hypot(*centre[:2]) + r)
+        angles = np.linspace(0, 2 * np.pi, 33)
+        return centre[2] - r, centre[:2] + r * np.column_stack([np.cos(angles), np.sin(angles)])
     elif shape.tag == "cylinder":
         r, half_length = float(shape.get("radius", "0")), float(shape.get("length", "0")) / 2
         angles = np.linspace(0, 2 * np.pi, 33)
@@ -204,7 +205,7 @@ def _collision_shape(collision: ET.Element, base_T_link: np.ndarray):
     else:
         return None
     points = corners @ rotation.T + centre
-    return float(points[:, 2].min()), float(np.hypot(points[:, 0], points[:, 1]).max())
+    return float(points[:, 2].min()), points[:, :2]
 
 
 def _fix_inertia(link: ET.Element, name: str, moves: bool, source: str, notices: list[str]) -> None:

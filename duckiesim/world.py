@@ -21,6 +21,10 @@ from duckiesim.errors import WorldError
 from duckiesim.robot import RobotDescription
 
 ROBOT_GEOM_GROUP = 5
+# Contact bits: the world's obstacles (MuJoCo's default contype = conaffinity = 1), its floor
+# planes, the robot's parts. The robot meets both, never itself; its wheels meet the floor as
+# spheres and obstacles as described.
+OBSTACLE_BIT, FLOOR_BIT, ROBOT_CONTYPE = 1, 4, 2
 MIN_TIMESTEP_S = 1e-5  # a world's physics step: smaller ones make a scan cost millions of steps
 # The wheels' velocity servos: kv = bandwidth x the robot's mass x wheel radius^2 (the inertia the
 # wheel drives through the floor), so a 1 kg robot on 33 mm wheels gets a servo as soft as its
@@ -210,20 +214,21 @@ def _robot_spec(robot: RobotDescription) -> tuple[mujoco.MjSpec, float]:
     for body in spec.bodies:
         for geom in body.geoms:
             geom.group = ROBOT_GEOM_GROUP
-            # Collide with the world (contype 1) but never with the robot's own parts.
-            geom.contype, geom.conaffinity = 2, 1
+            # Collide with the world's obstacles and floor but never with the robot's own parts.
+            geom.contype, geom.conaffinity = ROBOT_CONTYPE, OBSTACLE_BIT | FLOOR_BIT
             if body.name in robot.wheel_links:
-                # A sphere of the wheel radius touches the floor at one point: no scrub when turning.
-                geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
-                geom.size = [robot.wheel_radius, 0, 0]
-                geom.pos = [0, 0, 0]
-                geom.friction = [1.0, 0.005, 0.0001]
-                geom.condim = 3
+                geom.conaffinity = OBSTACLE_BIT  # the wheel as described meets obstacles, not the floor
             elif body.name in robot.frictionless_links:
                 # Contacts take the max friction of the pair unless one geom has priority.
                 geom.friction = [0.0, 0.0, 0.0]
                 geom.condim = 1
                 geom.priority = 1
+        if body.name in robot.wheel_links:
+            # A sphere of the wheel radius touches the floor at one point (a wide cylinder makes two
+            # edge contacts that scrub when turning); it meets nothing else, so the robot is no wider.
+            body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[robot.wheel_radius, 0, 0], pos=[0, 0, 0],
+                          friction=[1.0, 0.005, 0.0001], condim=3, group=ROBOT_GEOM_GROUP, contype=ROBOT_CONTYPE,
+                          conaffinity=FLOOR_BIT, mass=0.0)
     return spec, mass
 
 
@@ -296,6 +301,9 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
         _add_obstacle(spec, extra)
     if not any(g.type == mujoco.mjtGeom.mjGEOM_PLANE for g in spec.worldbody.geoms):
         spec.worldbody.add_geom(name="duckiesim_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
+    for geom in spec.geoms:
+        if geom.type == mujoco.mjtGeom.mjGEOM_PLANE:
+            geom.contype, geom.conaffinity = FLOOR_BIT, FLOOR_BIT
     prefix = f"{robot.name}/"
     # the root link where the wheels stand on the floor (z = 0), wherever the description puts it
     frame = spec.worldbody.add_frame(pos=[map_T_base[0], map_T_base[1], -robot.wheel_bottom_z],

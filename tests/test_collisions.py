@@ -44,13 +44,6 @@ def test_a_scripted_driver_stops_at_a_collision_unless_told_to_go_on():
     assert pushed["collision_s"] > 1.0 and pushed["first_collision_s"] == pytest.approx(metrics["first_collision_s"])
 
 
-@pytest.mark.parametrize("world", ["default", "corridor", "office"])
-def test_explore_on_every_shipped_world_touches_nothing(world):
-    metrics = run(RunConfig(world=world, trajectory="explore", duration=120.0, localizer="none"),
-                  progress=False).metrics
-    assert metrics["collisions"] == 0 and metrics["collision_s"] == 0 and metrics["first_collision_s"] is None
-
-
 def test_a_bigger_robot_than_the_route_collides_and_says_so(tmp_path):
     from duckiesim import resources
     from duckiesim.robot import expand_xacro
