@@ -491,8 +491,13 @@ def obstacle_shapes(obstacles: list[Obstacle]) -> tuple[list[np.ndarray], list[t
     return polygons, circles
 
 
-def reference_grid(world: World, resolution: float = 0.02, margin: float = 0.5):
-    """An occupancy grid rasterized from the world's true geometry (a reference, not a SLAM map)."""
+def reference_grid(world: World, resolution: float = 0.02, margin: float = 0.5, seen_from=None):
+    """An occupancy grid rasterized from the world's true geometry (a reference, not a SLAM map).
+
+    ``seen_from`` (x, y): the free space not connected to that point becomes unknown, as a map a
+    laser built from there would have it: the outside of a closed room is not free space the robot
+    saw, and the walls' outer faces are no surfaces it can meet (beside the inner ones, 0.1 m away,
+    they would blur every wall's line)."""
     from duckiesim.maps import rasterize_polygons
 
     from duckiesim.errors import MapError
@@ -508,7 +513,19 @@ def reference_grid(world: World, resolution: float = 0.02, margin: float = 0.5):
         raise MapError(f"{world.source}: the world spans {high[0] - low[0]:.4g} x {high[1] - low[1]:.4g} m: a "
                        f"{resolution:g} m grid of it would have {cells:.3g} cells, more than "
                        f"{limits.MAX_GRID_CELLS:.3g}; give a map (--map MAP.yaml) or make the world smaller")
-    return rasterize_polygons(polygons, circles, resolution, (*low, *high))
+    grid = rasterize_polygons(polygons, circles, resolution, (*low, *high))
+    if seen_from is None:
+        return grid
+    from scipy import ndimage
+
+    from duckiesim.maps import OccupancyGrid
+
+    labels, _ = ndimage.label(grid.free, structure=np.ones((3, 3), dtype=bool))
+    rows, cols = grid.world_to_cell(np.asarray(seen_from, dtype=float)[None, :2])
+    if not grid.in_bounds(rows, cols)[0] or labels[rows[0], cols[0]] == 0:
+        return grid  # a start outside the free space is refused elsewhere, with its own message
+    occupancy = np.where(grid.free & (labels != labels[rows[0], cols[0]]), -1, grid.occupancy)
+    return OccupancyGrid(occupancy.astype(np.int8), grid.resolution, grid.origin, convention=grid.convention)
 
 
 def obstacle_bounds(obstacles: list[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
