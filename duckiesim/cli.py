@@ -83,9 +83,10 @@ def _pose_or_unknown(text: str):
 
 
 def _name_value(text: str) -> tuple[str, str]:
-    if "=" not in text or not text.split("=", 1)[0]:
+    """NAME=VALUE, or ROS's NAME:=VALUE."""
+    name, _, value = text.partition(":=") if ":=" in text.split("=", 1)[0] + "=" else text.partition("=")
+    if not _ or not name:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
-    name, value = text.split("=", 1)
     return name, value
 
 
@@ -253,7 +254,9 @@ def _cmd_urdf(args) -> int:
     robot = parse_urdf(urdf, str(path), laser=args.laser)  # the same checks as a run, so a bad robot fails here too
     if args.summary:
         from duckiesim.robot_summary import summary
+        from duckiesim.world import check_robot
 
+        check_robot(robot)
         text = summary(robot)
         if args.output:
             outputs.atomic_write_text(args.output, text)
@@ -274,7 +277,11 @@ def _cmd_robots(args) -> int:
 
     paths = [Path(p) for p in args.xacro] if args.xacro else [resources.default_robot()]
     packages = {k: Path(v) for k, v in (args.packages or [])}
+    from duckiesim.world import check_robot
+
     robots = [load_robot(path, dict(args.robot_args or []), packages, args.laser) for path in paths]
+    for robot in robots:
+        check_robot(robot)  # what a run would refuse, refused here too
     sys.stdout.write("\n".join(summary(robot) for robot in robots))  # every one read before any is printed
     return 0
 

@@ -56,12 +56,12 @@ def check_pose(name: str, pose) -> None:
         check_number(f"{name} {label}", value, -limits.MAX_COORDINATE_M, limits.MAX_COORDINATE_M)
 
 
-DEFAULT_WHEEL_ACCELERATION = 10.0  # rad/s^2, for a robot whose description allows none
+DEFAULT_RIM_ACCELERATION = 1.0  # m/s^2 at the wheels' rim (10 rad/s^2 on mybot's 0.1 m wheels), when nothing says
 
 
 @dataclass(frozen=True)
 class SimulationConfig:
-    # rad/s^2; None: what the robot's diff-drive plugin allows, else DEFAULT_WHEEL_ACCELERATION
+    # rad/s^2; None: what the robot's diff-drive plugin allows, else DEFAULT_RIM_ACCELERATION
     wheel_acceleration: float | None = None
     max_timestep: float = 0.002  # s: the physics step is the largest at most this that divides the laser period
     encoders: EncoderNoise = field(default_factory=EncoderNoise)

@@ -30,6 +30,7 @@ from duckiesim.scan import LaserSpec
 logger = logging.getLogger(__name__)
 
 DEFAULT_WHEEL_TORQUE = 20.0  # N m, when the plugin declares none (Gazebo Sim's drives by velocity)
+DEFAULT_LASER_RATE_HZ = 10.0  # a ray sensor without <update_rate>
 _PACKAGE_URI = re.compile(r"package://([^/\"'\s]+)/")
 _RAY_SENSOR_TYPES = ("ray", "gpu_ray", "lidar", "gpu_lidar")
 
@@ -55,7 +56,8 @@ class RobotDescription:
     notices: tuple[str, ...] = ()  # what was read differently from the text, and why (said once as warnings)
     source: str = ""  # the file it was read from, for messages
     wheel_signs: tuple[float, float] = (1.0, 1.0)  # joint rotation sign that rolls each wheel forward
-    wheel_acceleration: float | None = None  # rad/s^2 the diff-drive plugin allows (None: it is silent)
+    wheel_acceleration: float | None = None  # rad/s^2 the diff-drive plugin allows (inf: no limit; None: silent)
+    torque_declared: bool = False
     mujoco_urdf: str = ""  # the URDF as MuJoCo takes it (see urdf_physics)
     wheel_bottom_z: float = 0.0  # the floor's height in the root link's frame (where the wheels touch it)
     lasers: tuple[str, ...] = ()  # every ray sensor's name
@@ -160,11 +162,11 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
     # Absolute: xacro resolves an include's relative path against the including file's folder.
     packages = {**resources.default_packages(), **{name: Path(folder).resolve() for name, folder in (packages or {}).items()}}
     mappings = {str(k): str(v) for k, v in (args or {}).items()}  # xacro writes into the dict
-    given, known_args = set(mappings), set()
+    given, known_args, legacy = set(mappings), set(), set()
     xacro.substitution_args_context["filename"] = str(path)
     try:
         with _xacro_packages(packages), warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()), \
-                _deadline(limits.XACRO_SECONDS), _xacro_arguments(known_args):
+                _deadline(limits.XACRO_SECONDS), _xacro_arguments(known_args), _legacy_xacro(legacy):
             warnings.simplefilter("ignore")
             document = xacro.process_file(str(path), mappings=mappings)
             urdf = document.toprettyxml(indent="  ")
@@ -181,6 +183,11 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
         raise RobotDescriptionError(f"{path}: xacro failed: out of memory (macros that multiply without end?)") \
             from None
     except (OSError, xacro.XacroException, Exception) as error:  # xacro raises many kinds
+        cause = error
+        while cause is not None and not isinstance(cause, RobotDescriptionError):
+            cause = cause.__cause__ or cause.__context__  # ours, wrapped by xacro (an unknown $(find))
+        if cause is not None:
+            raise RobotDescriptionError(f"{path}: {cause}") from None
         text = " ".join(str(error).split())
         if "RecursionError" in text or "maximum recursion depth" in text:
             message = "includes or macros recurse without end"
@@ -189,6 +196,9 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
         raise RobotDescriptionError(f"{path}: xacro failed: {message}") from None
     if len(urdf) > limits.MAX_XML_BYTES:
         raise RobotDescriptionError(f"{path}: expands to more than {limits.MAX_XML_BYTES // 2**20} MB of URDF")
+    if legacy:
+        _warn_once(str(path), f"pre-Noetic xacro ({', '.join(sorted(legacy))} without the xacro: prefix) read as the "
+                              f"xacro of its day did; xacro 2 and ROS 2 need <xacro:...>")
     unknown = sorted(given - known_args)
     if unknown:
         declared = f"it has: {', '.join(sorted(known_args))}" if known_args else "it has none"
@@ -201,6 +211,39 @@ def expand_xacro(path: Path | str, args: dict[str, str] | None = None,
         return str(Path(packages[package]).resolve()) + "/"
 
     return _PACKAGE_URI.sub(resolve, urdf)
+
+
+LEGACY_XACRO_TAGS = ("macro", "property", "include", "arg", "insert_block", "if", "unless")
+
+
+@contextlib.contextmanager
+def _legacy_xacro(used: set):
+    """Read pre-Noetic xacro as the xacro of its day did: the tags above without their ``xacro:``
+    prefix, and macros called by their bare name (xacro 2 takes both for plain XML, and a macro's
+    parameters then are undefined names). What was read so goes into ``used``."""
+    import xacro
+
+    parse, handle_macro_call = xacro.parse, xacro.handle_macro_call
+
+    def legacy_parse(inp, filename=None):
+        document = parse(inp, filename)
+        for tag in LEGACY_XACRO_TAGS:
+            for element in list(document.getElementsByTagName(tag)):
+                element.tagName = element.nodeName = "xacro:" + tag
+                used.add(f"<{tag}>")
+        return document
+
+    def legacy_macro_call(node, macros, symbols):
+        if not node.tagName.startswith("xacro:") and node.tagName in macros:
+            used.add("bare macro calls")
+            node.tagName = node.nodeName = "xacro:" + node.tagName
+        return handle_macro_call(node, macros, symbols)
+
+    xacro.parse, xacro.handle_macro_call = legacy_parse, legacy_macro_call
+    try:
+        yield
+    finally:
+        xacro.parse, xacro.handle_macro_call = parse, handle_macro_call
 
 
 class _Overtime(BaseException):  # not an Exception: xacro must not swallow it
@@ -336,6 +379,9 @@ def _laser_spec(sensor: _RaySensor, source: str) -> tuple[LaserSpec, list[str]]:
         raise RobotDescriptionError(f"{source}: {where}: <samples> must be a whole number in "
                                     f"[1, {limits.MAX_LASER_SAMPLES:,}], not {samples_value:g}")
     samples = max(1, int(round(samples_value * multiplier)))
+    if element.find("update_rate") is None or not (element.findtext("update_rate") or "").strip():
+        notices.append(f"{where} declares no <update_rate> (Gazebo's 0: every physics step): "
+                       f"{DEFAULT_LASER_RATE_HZ:g} Hz assumed")
     vertical = ray.find("scan/vertical")
     if vertical is not None and _float(vertical, "samples", 1.0, source, where) > 1:
         notices.append(f"{where} is a 3D lidar (vertical samples > 1): duckiesim casts its horizontal plane only")
@@ -352,7 +398,7 @@ def _laser_spec(sensor: _RaySensor, source: str) -> tuple[LaserSpec, list[str]]:
         range_resolution=_float(range_block, "resolution", 0.0, source, where),
         noise_mean=_float(noise, "mean", 0.0, source, where) if noise is not None else 0.0,
         noise_stddev=_float(noise, "stddev", 0.0, source, where) if noise is not None else 0.0,
-        update_rate=_float(element, "update_rate", 10.0, source, where),
+        update_rate=_float(element, "update_rate", DEFAULT_LASER_RATE_HZ, source, where),
         link=link,
         name=sensor.name,
     )
@@ -443,11 +489,18 @@ def _check_urdf_numbers(root: ET.Element, source: str) -> None:
                         raise RobotDescriptionError(f"{source}: {what} must not be negative")
 
 
+def _tag_value(node: ET.Element) -> str | None:
+    """An element's text, or its ``value`` attribute (``<mu1 value="0.1"/>``, as Gazebo reads it)."""
+    text = (node.text or "").strip()
+    return text if text else node.get("value")
+
+
 def _plugin_value(plugin: ET.Element, *tags: str) -> str | None:
     for tag in tags:
         node = plugin.find(tag)
-        if node is not None and node.text and node.text.strip():
-            return node.text.strip()
+        value = _tag_value(node) if node is not None else None
+        if value is not None and value.strip():
+            return value.strip()
     return None
 
 
@@ -480,12 +533,14 @@ def _drive_declaration(plugin: ET.Element | None, source: str) -> tuple[_DriveDe
         return _DriveDeclaration(), []
     notices = []
 
-    def number(tags, low, high, unit):
+    def number(tags, low, high, unit, zero_means=None):
         text = _plugin_value(plugin, *tags)
         if text is None:
             return None
         what = f"diff-drive plugin: <{next(t for t in tags if _plugin_value(plugin, t) is not None)}>"
         value = _text_number(text, what, source)
+        if value == 0 and zero_means is not None:
+            return zero_means
         if not low < value <= high:
             raise RobotDescriptionError(f"{source}: {what} {value:g} must be in ({low:g}, {high:g}] {unit}")
         return value
@@ -497,7 +552,9 @@ def _drive_declaration(plugin: ET.Element | None, source: str) -> tuple[_DriveDe
                        f"duckiesim drives the first pair ({lefts[0] if lefts else '?'}, {rights[0] if rights else '?'})")
     diameter = number(("wheelDiameter", "wheel_diameter"), 0.0, 200.0, "m")
     radius = number(("wheel_radius",), 0.0, 100.0, "m")
-    acceleration = number(("wheelAcceleration", "max_wheel_acceleration", "max_linear_acceleration"), 0.0, 1e6, "m/s^2")
+    # 0 (gazebo_ros' default) is no limit: the wheels take the speed asked for, as the torque allows
+    acceleration = number(("wheelAcceleration", "max_wheel_acceleration", "max_linear_acceleration"), 0.0, 1e6,
+                          "m/s^2", zero_means=math.inf)
     declared = _DriveDeclaration(
         left=lefts[0] if lefts else None, right=rights[0] if rights else None,
         separation=number(("wheelSeparation", "wheel_separation"), 0.0, 1000.0, "m"),
@@ -670,8 +727,9 @@ def parse_urdf(urdf: str, source: str = "<urdf>", laser: str | None = None) -> R
         mu1, mu2 = gazebo.find("mu1"), gazebo.find("mu2")
         if reference and mu1 is not None and mu2 is not None:
             where = f"<gazebo reference='{reference}'>"
-            if _text_number(mu1.text, f"{where} <mu1>", source) == 0 \
-                    and _text_number(mu2.text, f"{where} <mu2>", source) == 0:
+            # Gazebo takes <mu1>0.1</mu1> and <mu1 value="0.1"/> alike
+            if _text_number(_tag_value(mu1), f"{where} <mu1>", source) == 0 \
+                    and _text_number(_tag_value(mu2), f"{where} <mu2>", source) == 0:
                 frictionless.append(reference)
     wheel_bottom_z = 0.5 * (base_T_left[2, 3] + base_T_right[2, 3]) - radius
     physics = urdf_physics.prepare(root, urdf_model, (left_link, right_link), wheel_bottom_z, tuple(frictionless),
@@ -696,6 +754,7 @@ def parse_urdf(urdf: str, source: str = "<urdf>", laser: str | None = None) -> R
         frictionless_links=tuple(frictionless),
         footprint_xy=_footprint(urdf_model, base),
         max_wheel_torque=declared.torque if declared.torque is not None else DEFAULT_WHEEL_TORQUE,
+        torque_declared=declared.torque is not None,
         notices=tuple(notices),
         source=source,
         wheel_signs=signs,

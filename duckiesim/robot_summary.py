@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from duckiesim.config import DEFAULT_WHEEL_ACCELERATION
-from duckiesim.robot import DEFAULT_WHEEL_TORQUE, RobotDescription
+from duckiesim.config import DEFAULT_RIM_ACCELERATION
+from duckiesim.robot import RobotDescription
 
 
 def summary(robot: RobotDescription) -> str:
@@ -14,10 +14,14 @@ def summary(robot: RobotDescription) -> str:
     yaw = math.degrees(robot.base_T_laser[2])
     span = "a full turn" if laser.full_turn else f"{math.degrees(laser.angle_min):.1f}..{math.degrees(laser.angle_max):.1f} deg"
     signs = ["+" if s > 0 else "- (reversed)" for s in robot.wheel_signs]
-    torque = (f"{robot.max_wheel_torque:g} N m" if robot.max_wheel_torque != DEFAULT_WHEEL_TORQUE
-              else f"{robot.max_wheel_torque:g} N m (default or declared)")
-    acceleration = (f"{robot.wheel_acceleration:.3g} rad/s^2 (the plugin's {robot.wheel_acceleration * robot.wheel_radius:.3g} m/s^2)"
-                    if robot.wheel_acceleration is not None else f"{DEFAULT_WHEEL_ACCELERATION:g} rad/s^2 (default)")
+    torque = f"{robot.max_wheel_torque:g} N m" + ("" if robot.torque_declared else " (none declared: duckiesim's default)")
+    if robot.wheel_acceleration is None:
+        acceleration = f"{DEFAULT_RIM_ACCELERATION / robot.wheel_radius:.3g} rad/s^2 (none declared: {DEFAULT_RIM_ACCELERATION:g} m/s^2 at the rim)"
+    elif math.isinf(robot.wheel_acceleration):
+        acceleration = "no limit (the plugin's 0)"
+    else:
+        acceleration = (f"{robot.wheel_acceleration:.3g} rad/s^2 (the plugin's "
+                        f"{robot.wheel_acceleration * robot.wheel_radius:.3g} m/s^2)")
     lines = [
         f"{robot.name} ({robot.source})",
         f"  root link     {robot.root_link} (the robot's 2D pose; the floor at z = {robot.wheel_bottom_z:+.3f} m in it)",

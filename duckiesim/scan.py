@@ -12,6 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 
+FULL_TURN_TOLERANCE_RAD = 1e-3  # 6.28319 and 6.2832 are 2 pi written short; -3.14 .. 3.14 is Gazebo's spread
+
+
 @dataclass(frozen=True)
 class LaserSpec:
     """A planar laser as a Gazebo `ray` sensor describes it."""
@@ -31,7 +34,7 @@ class LaserSpec:
     @property
     def full_turn(self) -> bool:
         """A fan over the whole circle (0 to 2 pi, say): its two ends are the same direction."""
-        return self.samples > 1 and self.angle_max - self.angle_min >= 2 * np.pi * (1 - 0.5 / self.samples)
+        return self.samples > 1 and self.angle_max - self.angle_min >= 2 * np.pi - FULL_TURN_TOLERANCE_RAD
 
     @property
     def angle_increment(self) -> float:

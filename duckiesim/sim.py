@@ -60,10 +60,10 @@ class Simulation:
         self._wheel_qpos = [self.model.jnt_qposadr[world.joint_id(j)]
                             for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
         self._wheel_signs = np.asarray(robot.wheel_signs, dtype=float)
-        from duckiesim.config import DEFAULT_WHEEL_ACCELERATION
+        from duckiesim.config import DEFAULT_RIM_ACCELERATION
 
         self.wheel_acceleration = next(a for a in (config.wheel_acceleration, robot.wheel_acceleration,
-                                                   DEFAULT_WHEEL_ACCELERATION) if a is not None)
+                                                   DEFAULT_RIM_ACCELERATION / robot.wheel_radius) if a is not None)
         from duckiesim.world import ROBOT_GEOM_GROUP
 
         self._robot_geom = self.model.geom_group == ROBOT_GEOM_GROUP

@@ -73,7 +73,41 @@ def prepare(root: ET.Element, urdf_model, wheel_links: tuple[str, str], wheel_bo
             notices.append(f"link '{name}' touches the floor ({(lowest - wheel_bottom_z) * 1000:+.1f} mm from the "
                            f"wheels' contact): a caster, made frictionless (a fixed caster drags where a real one rolls)")
         _fix_inertia(link, name, name in moving, source, notices)
-    return PreparedUrdf(ET.tostring(root, encoding="unicode"), tuple(notices), tuple(casters), np.vstack(outline))
+    outline = np.vstack(outline)
+    reach = float(np.hypot(*outline.T).max()) if len(outline) else 0.0
+    masses = {link.get("name"): _mass(link) for link in root.findall("link")}
+    total = sum(masses.values())
+    for link in root.findall("link"):  # after the fixes: what the physics will integrate
+        gyration = _gyration_radius(link)
+        heavy = masses[link.get("name")] >= 0.2 * total  # a hubcap's placeholder inertia moves nothing
+        if reach > 0 and heavy and gyration > GYRATION_PLAUSIBLE * reach:
+            notices.append(f"link '{link.get('name')}': its inertia is that of a body {gyration:.2f} m in radius of "
+                           f"gyration, the robot reaches {reach:.2f} m: a placeholder? (it turns sluggishly, and "
+                           f"its wheels slip)")
+    return PreparedUrdf(ET.tostring(root, encoding="unicode"), tuple(notices), tuple(casters), outline)
+
+
+GYRATION_PLAUSIBLE = 1.5  # a link's radius of gyration at most this many times the robot's reach
+
+
+def _mass(link: ET.Element) -> float:
+    mass = link.find("inertial/mass")
+    try:
+        return max(float(mass.get("value", "0")), 0.0) if mass is not None else 0.0
+    except ValueError:
+        return 0.0
+
+
+def _gyration_radius(link: ET.Element) -> float:
+    inertial = link.find("inertial")
+    mass = inertial.find("mass") if inertial is not None else None
+    inertia = inertial.find("inertia") if inertial is not None else None
+    try:
+        value = float(mass.get("value", "0")) if mass is not None else 0.0
+        largest = max(float(inertia.get(key, "0")) for key in ("ixx", "iyy", "izz")) if inertia is not None else 0.0
+    except ValueError:
+        return 0.0
+    return math.sqrt(largest / value) if value > 0 and largest > 0 else 0.0
 
 
 def _mesh_path(mesh: ET.Element) -> Path:
@@ -210,6 +244,13 @@ def _collision_shape(collision: ET.Element, base_T_link: np.ndarray):
 
 def _fix_inertia(link: ET.Element, name: str, moves: bool, source: str, notices: list[str]) -> None:
     inertial = link.find("inertial")
+    for tag in ("mass", "inertia", "origin"):  # urdfdom and Gazebo read the first; MuJoCo refuses a repeat
+        repeats = inertial.findall(tag)[1:] if inertial is not None else []
+        for repeat in repeats:
+            inertial.remove(repeat)
+        if repeats:
+            notices.append(f"link '{name}': <inertial> has {len(repeats) + 1} <{tag}> elements: the first is used, "
+                           f"as urdfdom and Gazebo do")
     inertia = inertial.find("inertia") if inertial is not None else None
     mass_element = inertial.find("mass") if inertial is not None else None
     mass = float(mass_element.get("value", "0")) if mass_element is not None else 0.0

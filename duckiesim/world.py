@@ -9,6 +9,7 @@ friction. Every robot geom goes into ``ROBOT_GEOM_GROUP`` so that the laser can 
 
 from __future__ import annotations
 
+import dataclasses
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +32,7 @@ MIN_TIMESTEP_S = 1e-5  # a world's physics step: smaller ones make a scan cost m
 # size needs (a fixed 20 N m s/rad made such a robot hop and pitch 40 degrees; mybot, 15.7 kg on
 # 0.1 m wheels, tracks within 1 mm at any kv from 2 to 20).
 WHEEL_SERVO_BANDWIDTH = 25.0  # 1/s
+WHEEL_CONTACT_TIMECONST_S = 0.004  # twice the largest physics step
 
 
 @dataclass(frozen=True)
@@ -201,7 +203,12 @@ def _robot_spec(robot: RobotDescription) -> tuple[mujoco.MjSpec, float]:
     where = robot.source or f"robot '{robot.name}'"
     urdf = robot.mujoco_urdf or robot.urdf
     try:
-        mass = float(mujoco.MjSpec.from_string(urdf).compile().body_mass.sum())
+        mujoco.MjSpec.from_string(urdf).compile()  # as described: its own faults first
+        # free, so that the root and what is fixed to it are not welded into the world (and lost to the
+        # sum); a fresh spec, as compiling fuses the first one's static bodies away
+        probe = mujoco.MjSpec.from_string(urdf)
+        probe.worldbody.first_body().add_freejoint()
+        mass = float(probe.compile().body_mass.sum())
         spec = mujoco.MjSpec.from_string(urdf)
     except Exception as error:
         raise RobotDescriptionError(f"{where}: MuJoCo rejects the robot: {_first_line(error)}") from None
@@ -226,10 +233,17 @@ def _robot_spec(robot: RobotDescription) -> tuple[mujoco.MjSpec, float]:
         if body.name in robot.wheel_links:
             # A sphere of the wheel radius touches the floor at one point (a wide cylinder makes two
             # edge contacts that scrub when turning); it meets nothing else, so the robot is no wider.
+            # A stiff contact (time constant 2 physics steps): a soft one lets a light robot's wheels sink
+            # 0.3 mm into the floor, and the rolling radius shrinks by as much (0.6% of odometry on 33 mm wheels).
             body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[robot.wheel_radius, 0, 0], pos=[0, 0, 0],
                           friction=[1.0, 0.005, 0.0001], condim=3, group=ROBOT_GEOM_GROUP, contype=ROBOT_CONTYPE,
-                          conaffinity=FLOOR_BIT, mass=0.0)
+                          conaffinity=FLOOR_BIT, mass=0.0, solref=[WHEEL_CONTACT_TIMECONST_S, 1.0])
     return spec, mass
+
+
+def check_robot(robot: RobotDescription) -> None:
+    """What building a world with this robot would refuse of the robot itself (MuJoCo's compiler)."""
+    _robot_spec(robot)
 
 
 def _first_line(error: BaseException) -> str:
@@ -518,14 +532,12 @@ def reference_grid(world: World, resolution: float = 0.02, margin: float = 0.5, 
         return grid
     from scipy import ndimage
 
-    from duckiesim.maps import OccupancyGrid
-
     labels, _ = ndimage.label(grid.free, structure=np.ones((3, 3), dtype=bool))
     rows, cols = grid.world_to_cell(np.asarray(seen_from, dtype=float)[None, :2])
     if not grid.in_bounds(rows, cols)[0] or labels[rows[0], cols[0]] == 0:
         return grid  # a start outside the free space is refused elsewhere, with its own message
     occupancy = np.where(grid.free & (labels != labels[rows[0], cols[0]]), -1, grid.occupancy)
-    return OccupancyGrid(occupancy.astype(np.int8), grid.resolution, grid.origin, convention=grid.convention)
+    return dataclasses.replace(grid, occupancy=occupancy.astype(np.int8))
 
 
 def obstacle_bounds(obstacles: list[Obstacle]) -> tuple[np.ndarray, np.ndarray]:

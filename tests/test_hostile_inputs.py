@@ -801,8 +801,16 @@ case(C, "10 days at 200 Hz", ["run", "--duration", "864000", "--arg", "laser_rat
 case(C, "saving a day of scans", ["run", "--duration", "86400", "--save-scans", "--localizer", "none", *OUT],
      "save_scans: 3.46e+06 scans of 720 beams are 10.0 GB of ranges, more than 2 GB")
 case(C, "map start 99 km away", ["map", "--start", "99999,0,0", "--out", "{tmp}/m"], "map: a 0.02 m grid over 1e+05 x 12.2 m")
-case(C, "map of a world without routes", ["map", "--world", "{tmp}/w.xml", "--out", "{tmp}/m"],
-     "unknown trajectory 'explore' for world {tmp}/w.xml", {"w.xml": DEFAULT_WORLD})
+TIGHT_ROOM = """<mujoco><worldbody><geom name="floor" type="plane" size="2 2 0.1"/>
+  <geom name="n" type="box" pos="0 0.45 0.25" size="0.5 0.1 0.25"/><geom name="s" type="box" pos="0 -0.45 0.25" size="0.5 0.1 0.25"/>
+  <geom name="e" type="box" pos="0.45 0 0.25" size="0.1 0.5 0.25"/><geom name="w" type="box" pos="-0.45 0 0.25" size="0.1 0.5 0.25"/>
+</worldbody></mujoco>"""
+case(C, "map of a world too tight to explore", ["map", "--world", "{tmp}/w.xml", "--out", "{tmp}/m"],
+     "trajectory explore in {tmp}/w.xml: no place in the map is 0.47 m from every wall (the robot's reach 0.42 m "
+     "+ 0.05 m)", {"w.xml": TIGHT_ROOM})
+case(C, "goal unreachable", ["run", "--goal", "2.6,2.4", "--localizer", "none", "--out", "{tmp}/o"],
+     "goal (2.6, 2.4) is not reachable by a robot reaching 0.42 m (+0.05 m): -0.03 m from a wall there")
+case(C, "goal not a point", ["run", "--goal", "2.6", "--out", "{tmp}/o"], "argument --goal: expected X,Y")
 case(F, "kidnap into a wall", RUN_CONFIG, "kidnap.to -3.4,2.6,0 puts the robot inside obstacle 'box_nw'",
      {"c.yaml": QUICK + "kidnap: {at: 0.1, to: [-3.4, 2.6, 0]}\n"})
 
