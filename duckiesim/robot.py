@@ -56,8 +56,6 @@ class RobotDescription:
     notices: tuple[str, ...] = ()  # what was read differently from the text, and why (said once as warnings)
     source: str = ""  # the file it was read from, for messages
     wheel_signs: tuple[float, float] = (1.0, 1.0)  # joint rotation sign that rolls each wheel forward
-    # every driven wheel: (joint, side 0 left / 1 right, sign); the first of each side is the pair above
-    wheels: tuple[tuple[str, int, float], ...] = ()
     wheel_acceleration: float | None = None  # rad/s^2 the diff-drive plugin allows (inf: no limit; None: silent)
     torque_declared: bool = False
     mujoco_urdf: str = ""  # the URDF as MuJoCo takes it (see urdf_physics)
@@ -512,8 +510,8 @@ def _diff_drive_plugin(root: ET.Element) -> ET.Element | None:
     ``ignition-gazebo-diff-drive-system``)."""
     for gazebo in root.findall("gazebo"):
         for plugin in gazebo.findall("plugin"):
-            words = (plugin.get("filename", "") + " " + plugin.get("name", "")).lower().replace("_", "").replace("-", "")
-            if "diffdrive" in words or "skidsteer" in words:
+            words = (plugin.get("filename", "") + " " + plugin.get("name", "")).lower()
+            if "diffdrive" in words.replace("_", "").replace("-", ""):
                 return plugin
     return None
 
@@ -522,8 +520,8 @@ def _diff_drive_plugin(root: ET.Element) -> ET.Element | None:
 class _DriveDeclaration:
     """What a diff-drive plugin declares, in SI units (None where it is silent)."""
 
-    lefts: tuple[str, ...] = ()
-    rights: tuple[str, ...] = ()
+    left: str | None = None
+    right: str | None = None
     separation: float | None = None
     radius: float | None = None
     torque: float | None = None
@@ -547,19 +545,18 @@ def _drive_declaration(plugin: ET.Element | None, source: str) -> tuple[_DriveDe
             raise RobotDescriptionError(f"{source}: {what} {value:g} must be in ({low:g}, {high:g}] {unit}")
         return value
 
-    # gazebo_ros' skid steer names four (leftFrontJoint ...); diff drive with num_wheel_pairs and Gazebo
-    # Sim's DiffDrive repeat left_joint / right_joint
-    lefts = [n.text.strip() for tag in ("leftJoint", "left_joint", "leftFrontJoint", "leftRearJoint")
-             for n in plugin.findall(tag) if n.text and n.text.strip()]
-    rights = [n.text.strip() for tag in ("rightJoint", "right_joint", "rightFrontJoint", "rightRearJoint")
-              for n in plugin.findall(tag) if n.text and n.text.strip()]
+    lefts = [n.text.strip() for tag in ("leftJoint", "left_joint") for n in plugin.findall(tag) if n.text]
+    rights = [n.text.strip() for tag in ("rightJoint", "right_joint") for n in plugin.findall(tag) if n.text]
+    if len(lefts) > 1 or len(rights) > 1:
+        notices.append(f"diff-drive plugin names {len(lefts)} left and {len(rights)} right joints (skid steer): "
+                       f"duckiesim drives the first pair ({lefts[0] if lefts else '?'}, {rights[0] if rights else '?'})")
     diameter = number(("wheelDiameter", "wheel_diameter"), 0.0, 200.0, "m")
     radius = number(("wheel_radius",), 0.0, 100.0, "m")
     # 0 (gazebo_ros' default) is no limit: the wheels take the speed asked for, as the torque allows
     acceleration = number(("wheelAcceleration", "max_wheel_acceleration", "max_linear_acceleration"), 0.0, 1e6,
                           "m/s^2", zero_means=math.inf)
     declared = _DriveDeclaration(
-        lefts=tuple(dict.fromkeys(lefts)), rights=tuple(dict.fromkeys(rights)),
+        left=lefts[0] if lefts else None, right=rights[0] if rights else None,
         separation=number(("wheelSeparation", "wheel_separation"), 0.0, 1000.0, "m"),
         radius=radius if radius is not None else (diameter / 2 if diameter is not None else None),
         torque=number(("wheelTorque", "torque", "max_wheel_torque"), 0.0, 1e6, "N m"),
@@ -567,45 +564,28 @@ def _drive_declaration(plugin: ET.Element | None, source: str) -> tuple[_DriveDe
     return declared, notices
 
 
-def _wheel_joints(urdf_model, declared: _DriveDeclaration, source: str) -> tuple[list[str], list[str]]:
-    """(left, right) wheel joints: the plugin's, or the continuous joints that turn about the robot's
-    y axis, split by the side they are on (two: a differential drive; more: a skid steer)."""
+def _wheel_joints(urdf_model, declared: _DriveDeclaration, source: str) -> tuple[str, str]:
+    """(left, right) wheel joints: the plugin's, or the two continuous joints."""
     joints = urdf_model.joint_map
     continuous = [name for name, joint in joints.items() if joint.type == "continuous"]
-    if declared.lefts or declared.rights:
-        for side, names in (("left", declared.lefts), ("right", declared.rights)):
-            if not names:
+    if declared.left is not None or declared.right is not None:
+        for side, name in (("left", declared.left), ("right", declared.right)):
+            if name is None:
                 raise RobotDescriptionError(f"{source}: diff-drive plugin names no {side} joint")
-            for name in names:
-                if name not in joints:
-                    raise RobotDescriptionError(f"{source}: diff-drive {side} joint '{name}' is not a joint of the URDF "
-                                                f"(continuous joints: {', '.join(continuous) or 'none'})")
-                if joints[name].type != "continuous":
-                    raise RobotDescriptionError(f"{source}: joint '{name}' (diff-drive {side} wheel) is "
-                                                f"{joints[name].type}, not continuous: a wheel must turn without limits")
-        return list(declared.lefts), list(declared.rights)
-    across = [name for name in continuous if _axis_in_base(urdf_model, name) is not None
-              and abs(_axis_in_base(urdf_model, name)[1]) >= math.cos(math.radians(10.0))]
-    y = {name: urdf_model.get_transform(joints[name].child, urdf_model.base_link)[1, 3] for name in across}
-    lefts, rights = [n for n in across if y[n] > 0], [n for n in across if y[n] < 0]
-    if len(across) == 2 and len(lefts) == len(rights) == 1 or len(across) >= 4 and lefts and rights:
-        return sorted(lefts, key=lambda n: -urdf_model.get_transform(joints[n].child, urdf_model.base_link)[0, 3]), \
-            sorted(rights, key=lambda n: -urdf_model.get_transform(joints[n].child, urdf_model.base_link)[0, 3])
-    if len(continuous) == 2:  # the two, whatever their axes say (the axis check names the problem)
-        by_y = sorted(continuous, key=lambda n: urdf_model.get_transform(joints[n].child, urdf_model.base_link)[1, 3])
-        return [by_y[1]], [by_y[0]]
-    raise RobotDescriptionError(
-        f"{source}: needs two continuous wheel joints (or a diff-drive plugin naming them), found {len(continuous)}"
-        + (f" ({len(across)} turning about the robot's y axis: {len(lefts)} on the left, {len(rights)} on the right)"
-           if continuous else ""))
-
-
-def _axis_in_base(urdf_model, joint_name: str) -> np.ndarray | None:
-    joint = urdf_model.joint_map[joint_name]
-    axis = np.asarray(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
-    if not np.linalg.norm(axis) > 0:
-        return None
-    return urdf_model.get_transform(joint.child, urdf_model.base_link)[:3, :3] @ (axis / np.linalg.norm(axis))
+            if name not in joints:
+                raise RobotDescriptionError(f"{source}: diff-drive {side} joint '{name}' is not a joint of the URDF "
+                                            f"(continuous joints: {', '.join(continuous) or 'none'})")
+            if joints[name].type != "continuous":
+                raise RobotDescriptionError(f"{source}: joint '{name}' (diff-drive {side} wheel) is {joints[name].type}, "
+                                            f"not continuous: a wheel must turn without limits")
+        return declared.left, declared.right
+    if len(continuous) != 2:
+        raise RobotDescriptionError(
+            f"{source}: needs two continuous wheel joints (or a diff-drive plugin naming them), found {len(continuous)}"
+        )
+    # Without a plugin: the wheel further along +y (the robot's left) is the left wheel.
+    by_y = sorted(continuous, key=lambda name: urdf_model.get_transform(joints[name].child, urdf_model.base_link)[1, 3])
+    return by_y[1], by_y[0]
 
 
 def _wheel_radius(urdf_model, link_name: str, declared_radius: float | None, source: str) -> float | None:
@@ -627,9 +607,12 @@ def _wheel_sign(urdf_model, joint_name: str, source: str) -> float:
     """+1 if turning the joint positively rolls the robot forward, -1 if backward: whatever the
     joint's frame and axis, a wheel rolling on the floor moves its hub at omega x (hub - contact),
     forward when the spin axis, in the root frame, points to +y."""
-    axis_base = _axis_in_base(urdf_model, joint_name)
-    if axis_base is None:
+    joint = urdf_model.joint_map[joint_name]
+    axis = np.asarray(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
+    if not np.linalg.norm(axis) > 0:
         raise RobotDescriptionError(f"{source}: joint '{joint_name}': <axis xyz> must not be zero")
+    base_R_joint = urdf_model.get_transform(joint.child, urdf_model.base_link)[:3, :3]
+    axis_base = base_R_joint @ (axis / np.linalg.norm(axis))
     if abs(axis_base[1]) < math.cos(math.radians(10.0)):
         raise RobotDescriptionError(
             f"{source}: joint '{joint_name}': its axis points ({axis_base[0]:.2f}, {axis_base[1]:.2f}, "
@@ -686,44 +669,34 @@ def parse_urdf(urdf: str, source: str = "<urdf>", laser: str | None = None) -> R
         raise RobotDescriptionError(f"{source}: URDF has no single root link")
 
     declared, notices = _drive_declaration(_diff_drive_plugin(root), source)
-    lefts, rights = _wheel_joints(urdf_model, declared, source)
+    left, right = _wheel_joints(urdf_model, declared, source)
     base = urdf_model.base_link
-
-    def hub(joint):  # the wheel's centre in the root frame
-        return urdf_model.get_transform(urdf_model.joint_map[joint].child, base)[:3, 3]
-
-    left_y, right_y = np.mean([hub(j)[1] for j in lefts]), np.mean([hub(j)[1] for j in rights])
-    if left_y < right_y:
-        notices.append(f"the left wheel joint{'s' * (len(lefts) > 1)} {', '.join(repr(j) for j in lefts)} "
-                       f"{'are' if len(lefts) > 1 else 'is'} on the robot's right (y {left_y:g} m < {right_y:g} m): "
-                       f"the sides are swapped so that positive yaw turns left")
-        lefts, rights, left_y, right_y = rights, lefts, right_y, left_y
-    left, right = lefts[0], rights[0]
-    left_link, right_link = urdf_model.joint_map[left].child, urdf_model.joint_map[right].child
-    wheels = [(joint, urdf_model.joint_map[joint].child, side) for side, names in enumerate((lefts, rights))
-              for joint in names]
-    radii = [_wheel_radius(urdf_model, link, declared.radius, source) for _, link, _ in wheels]
-    for (_, link, _), wheel_radius in zip(wheels, radii):
-        if wheel_radius is None:
-            raise RobotDescriptionError(f"{source}: wheel link '{link}' has no cylinder or sphere geometry and the "
-                                        f"diff-drive plugin declares no wheel diameter or radius")
-    radius = radii[0]
-    if max(radii) - min(radii) > 1e-9:
-        raise RobotDescriptionError(f"{source}: wheels differ in radius ({', '.join(f'{r:g}' for r in radii)} m)")
-    separation = float(left_y - right_y)
-    axle_x = float(np.mean([hub(joint)[0] for joint, _, _ in wheels]))
+    left_link = urdf_model.joint_map[left].child
+    right_link = urdf_model.joint_map[right].child
+    base_T_left = urdf_model.get_transform(left_link, base)
+    base_T_right = urdf_model.get_transform(right_link, base)
+    if base_T_left[1, 3] < base_T_right[1, 3]:
+        notices.append(f"the left wheel joint '{left}' is on the robot's right (y {base_T_left[1, 3]:g} m < "
+                       f"{base_T_right[1, 3]:g} m): the two are swapped so that positive yaw turns left")
+        left, right, left_link, right_link = right, left, right_link, left_link
+        base_T_left, base_T_right = base_T_right, base_T_left
+    radius = _wheel_radius(urdf_model, left_link, declared.radius, source)
+    right_radius = _wheel_radius(urdf_model, right_link, declared.radius, source)
+    if radius is None or right_radius is None:
+        raise RobotDescriptionError(f"{source}: wheel link '{left_link if radius is None else right_link}' has no "
+                                    f"cylinder or sphere geometry and the diff-drive plugin declares no wheel "
+                                    f"diameter or radius")
+    if abs(radius - right_radius) > 1e-9:
+        raise RobotDescriptionError(f"{source}: wheels differ in radius ({radius} vs {right_radius})")
+    separation = float(abs(base_T_left[1, 3] - base_T_right[1, 3]))
+    axle_x = float(0.5 * (base_T_left[0, 3] + base_T_right[0, 3]))
     if not separation > 1e-3:
         raise RobotDescriptionError(f"{source}: wheel joints '{left}' and '{right}' are not apart along y")
-    wheel_signs = [_wheel_sign(urdf_model, joint, source) for joint, _, _ in wheels]
-    for (joint, _, _), sign in zip(wheels, wheel_signs):
+    signs = (_wheel_sign(urdf_model, left, source), _wheel_sign(urdf_model, right, source))
+    for joint, sign in zip((left, right), signs):
         if sign < 0:
             notices.append(f"wheel joint '{joint}' turns backward for a positive rotation (its axis points to the "
                            f"robot's right): driven and read with the sign reversed")
-    signs = (wheel_signs[0], wheel_signs[len(lefts)])
-    if len(wheels) > 2:
-        notices.append(f"skid steer: {len(lefts)} wheels on the left, {len(rights)} on the right, each side driven at "
-                       f"one speed; turning scrubs them sideways as a real skid steer's do (it turns less than the "
-                       f"{separation:.3f} m track says)")
     if declared.separation is not None and abs(declared.separation - separation) > 1e-3:
         notices.append(f"diff-drive plugin declares a wheel separation of {declared.separation:g} m but the "
                        f"URDF geometry gives {separation:g} m; using the geometry")
@@ -758,9 +731,9 @@ def parse_urdf(urdf: str, source: str = "<urdf>", laser: str | None = None) -> R
             if _text_number(_tag_value(mu1), f"{where} <mu1>", source) == 0 \
                     and _text_number(_tag_value(mu2), f"{where} <mu2>", source) == 0:
                 frictionless.append(reference)
-    wheel_bottom_z = float(np.mean([hub(joint)[2] for joint, _, _ in wheels])) - radius
-    physics = urdf_physics.prepare(root, urdf_model, tuple(link for _, link, _ in wheels), wheel_bottom_z,
-                                    tuple(frictionless), source)
+    wheel_bottom_z = 0.5 * (base_T_left[2, 3] + base_T_right[2, 3]) - radius
+    physics = urdf_physics.prepare(root, urdf_model, (left_link, right_link), wheel_bottom_z, tuple(frictionless),
+                                    source)
     notices += physics.notices
     frictionless += [link for link in physics.caster_links if link not in frictionless]
 
@@ -772,8 +745,7 @@ def parse_urdf(urdf: str, source: str = "<urdf>", laser: str | None = None) -> R
         root_link=base,
         left_wheel_joint=left,
         right_wheel_joint=right,
-        wheel_links=tuple(link for _, link, _ in wheels),
-        wheels=tuple((joint, side, sign) for (joint, _, side), sign in zip(wheels, wheel_signs)),
+        wheel_links=(left_link, right_link),
         wheel_radius=radius,
         wheel_separation=separation,
         axle_x=axle_x,

@@ -57,22 +57,22 @@ class Simulation:
         root_joint = world.joint_id("root")
         self._root_qpos = self.model.jnt_qposadr[root_joint]
         self._root_dof = self.model.jnt_dofadr[root_joint]
+        self._wheel_qpos = [self.model.jnt_qposadr[world.joint_id(j)]
+                            for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
+        self._wheel_signs = np.asarray(robot.wheel_signs, dtype=float)
         from duckiesim.config import DEFAULT_RIM_ACCELERATION
-        from duckiesim.world import ROBOT_GEOM_GROUP, driven_wheels
 
-        wheels = driven_wheels(robot)  # the actuators' order
-        self._wheel_qpos = np.array([self.model.jnt_qposadr[world.joint_id(j)] for j, _, _ in wheels])
-        self._wheel_dof = np.array([self.model.jnt_dofadr[world.joint_id(j)] for j, _, _ in wheels])
-        self._wheel_side = np.array([side for _, side, _ in wheels])
-        self._wheel_signs = np.array([sign for _, _, sign in wheels], dtype=float)
-        self._side_count = np.bincount(self._wheel_side, minlength=2).astype(float)
         self.wheel_acceleration = next(a for a in (config.wheel_acceleration, robot.wheel_acceleration,
                                                    DEFAULT_RIM_ACCELERATION / robot.wheel_radius) if a is not None)
+        from duckiesim.world import ROBOT_GEOM_GROUP
+
         self._robot_geom = self.model.geom_group == ROBOT_GEOM_GROUP
         self._floor_geom = self.model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
-        self._target = np.zeros(len(wheels))  # wheel joint velocities commanded, rad/s
-        self._ramped = np.zeros(len(wheels))  # ... as the acceleration limit lets them follow
-        self._servo_integral = np.zeros(len(wheels))
+        self._target = np.zeros(2)  # wheel joint velocities commanded, rad/s
+        self._ramped = np.zeros(2)  # ... as the acceleration limit lets them follow
+        self._servo_integral = np.zeros(2)
+        self._wheel_dof = [self.model.jnt_dofadr[world.joint_id(j)]
+                           for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
         self._scan_index = 0
         self.odometry.update(*self.wheel_angles())
 
@@ -85,7 +85,7 @@ class Simulation:
         return self.model.opt.timestep
 
     def set_cmd_vel(self, v: float, w: float) -> None:
-        self._target = np.array(self.geometry.wheel_speeds(v, w))[self._wheel_side] * self._wheel_signs
+        self._target = np.array(self.geometry.wheel_speeds(v, w)) * self._wheel_signs
 
     def map_T_base(self) -> np.ndarray:
         """True planar pose of the root link (from qpos: no lag after a step)."""
@@ -102,9 +102,8 @@ class Simulation:
 
     def wheel_angles(self) -> tuple[float, float]:
         """(left, right) wheel angles, positive forward (as the encoders count them)."""
-        angles = np.bincount(self._wheel_side, self._wheel_signs * self.data.qpos[self._wheel_qpos], minlength=2)
-        left, right = angles / self._side_count  # a side's wheels: their mean (a skid steer's encoders)
-        return float(left), float(right)
+        left, right = self._wheel_signs
+        return left * float(self.data.qpos[self._wheel_qpos[0]]), right * float(self.data.qpos[self._wheel_qpos[1]])
 
     def world_T_laser(self) -> np.ndarray:
         world_T_base = np.eye(4)

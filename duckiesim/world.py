@@ -241,12 +241,6 @@ def _robot_spec(robot: RobotDescription) -> tuple[mujoco.MjSpec, float]:
     return spec, mass
 
 
-def driven_wheels(robot: RobotDescription) -> tuple[tuple[str, int, float], ...]:
-    """(joint, side 0 left / 1 right, sign) of every driven wheel."""
-    return robot.wheels or ((robot.left_wheel_joint, 0, robot.wheel_signs[0]),
-                            (robot.right_wheel_joint, 1, robot.wheel_signs[1]))
-
-
 def check_robot(robot: RobotDescription) -> None:
     """What building a world with this robot would refuse of the robot itself (MuJoCo's compiler)."""
     _robot_spec(robot)
@@ -331,7 +325,7 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
     robot_spec, robot_mass = _robot_spec(robot)
     spec.attach(robot_spec, frame=frame, prefix=prefix)
     servo_gain = WHEEL_SERVO_BANDWIDTH * robot_mass * robot.wheel_radius ** 2
-    for joint, _, _ in driven_wheels(robot):  # the actuators in this order (sim.py drives them so)
+    for joint in (robot.left_wheel_joint, robot.right_wheel_joint):
         actuator = spec.add_actuator(name=f"{prefix}{joint}_velocity", target=f"{prefix}{joint}",
                                      trntype=mujoco.mjtTrn.mjTRN_JOINT)
         actuator.set_to_velocity(kv=servo_gain)
