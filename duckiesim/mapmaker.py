@@ -184,6 +184,9 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
         **quality,
         "laser_noise_stddev_m": laser.noise_stddev,  # of the laser that built the map
         "surface_points_bias_m": float(offsets.mean()),
+        # the pull-back into the walls that puts the points on the true surfaces on average (the
+        # laser's stddev is a first guess: a noisier laser's walls stand less than one stddev out)
+        "surface_offset_m": float(laser.noise_stddev + offsets.mean()),
         "surface_points_stddev_m": float(offsets.std()),
         "front_end_end_drift_m": float(errors[-1]),
         "front_end_max_error_m": float(errors.max()),

@@ -510,8 +510,8 @@ def _diff_drive_plugin(root: ET.Element) -> ET.Element | None:
     ``ignition-gazebo-diff-drive-system``)."""
     for gazebo in root.findall("gazebo"):
         for plugin in gazebo.findall("plugin"):
-            words = (plugin.get("filename", "") + " " + plugin.get("name", "")).lower()
-            if "diffdrive" in words.replace("_", "").replace("-", ""):
+            words = (plugin.get("filename", "") + " " + plugin.get("name", "")).lower().replace("_", "").replace("-", "")
+            if "diffdrive" in words or "skidsteer" in words:
                 return plugin
     return None
 
@@ -545,11 +545,15 @@ def _drive_declaration(plugin: ET.Element | None, source: str) -> tuple[_DriveDe
             raise RobotDescriptionError(f"{source}: {what} {value:g} must be in ({low:g}, {high:g}] {unit}")
         return value
 
-    lefts = [n.text.strip() for tag in ("leftJoint", "left_joint") for n in plugin.findall(tag) if n.text]
-    rights = [n.text.strip() for tag in ("rightJoint", "right_joint") for n in plugin.findall(tag) if n.text]
+    # gazebo_ros' skid steer names four (leftFrontJoint ...); diff drive with num_wheel_pairs and Gazebo
+    # Sim's DiffDrive repeat left_joint / right_joint
+    lefts = list(dict.fromkeys(n.text.strip() for tag in ("leftJoint", "left_joint", "leftFrontJoint", "leftRearJoint")
+                               for n in plugin.findall(tag) if n.text and n.text.strip()))
+    rights = list(dict.fromkeys(n.text.strip() for tag in ("rightJoint", "right_joint", "rightFrontJoint",
+                                                            "rightRearJoint")
+                                for n in plugin.findall(tag) if n.text and n.text.strip()))
     if len(lefts) > 1 or len(rights) > 1:
-        notices.append(f"diff-drive plugin names {len(lefts)} left and {len(rights)} right joints (skid steer): "
-                       f"duckiesim drives the first pair ({lefts[0] if lefts else '?'}, {rights[0] if rights else '?'})")
+        raise RobotDescriptionError(_skid_steer_message(source, lefts + rights))
     diameter = number(("wheelDiameter", "wheel_diameter"), 0.0, 200.0, "m")
     radius = number(("wheel_radius",), 0.0, 100.0, "m")
     # 0 (gazebo_ros' default) is no limit: the wheels take the speed asked for, as the torque allows
@@ -579,6 +583,10 @@ def _wheel_joints(urdf_model, declared: _DriveDeclaration, source: str) -> tuple
                 raise RobotDescriptionError(f"{source}: joint '{name}' (diff-drive {side} wheel) is {joints[name].type}, "
                                             f"not continuous: a wheel must turn without limits")
         return declared.left, declared.right
+    if len(continuous) > 2:  # the wheels among them: those turning about the robot's y axis (not a spinning lidar)
+        continuous = [name for name in continuous if abs(_axis_in_base(urdf_model, name)[1]) >= math.cos(math.radians(10))]
+        if len(continuous) > 2:
+            raise RobotDescriptionError(_skid_steer_message(source, continuous))
     if len(continuous) != 2:
         raise RobotDescriptionError(
             f"{source}: needs two continuous wheel joints (or a diff-drive plugin naming them), found {len(continuous)}"
@@ -586,6 +594,19 @@ def _wheel_joints(urdf_model, declared: _DriveDeclaration, source: str) -> tuple
     # Without a plugin: the wheel further along +y (the robot's left) is the left wheel.
     by_y = sorted(continuous, key=lambda name: urdf_model.get_transform(joints[name].child, urdf_model.base_link)[1, 3])
     return by_y[1], by_y[0]
+
+
+def _skid_steer_message(source: str, joints: list[str]) -> str:
+    return (f"{source}: {len(joints)} driven wheel joints ({', '.join(joints)}): a skid steer; duckiesim simulates "
+            f"differential drives (two driven wheels, casters free) only")
+
+
+def _axis_in_base(urdf_model, joint_name: str) -> np.ndarray:
+    """The joint's axis in the root frame (zero if the description gives a zero axis)."""
+    joint = urdf_model.joint_map[joint_name]
+    axis = np.asarray(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
+    norm = np.linalg.norm(axis)
+    return urdf_model.get_transform(joint.child, urdf_model.base_link)[:3, :3] @ (axis / norm if norm > 0 else axis)
 
 
 def _wheel_radius(urdf_model, link_name: str, declared_radius: float | None, source: str) -> float | None:

@@ -405,6 +405,10 @@ for name, replacements, expect in (
          "r.urdf: ray sensor 'head_hokuyo_sensor' on 'hokuyo': <samples> must be a whole number in [1, 100,000]"),
         ("wheel axis along x", [('<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="0 1 0"/>', '<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="1 0 0"/>')],
          "r.urdf: joint 'left_wheel_hinge': its axis points (1.00, 0.00, 0.00) in 'footprint', not across the robot"),
+        ("skid steer plugin", [("<leftJoint>left_wheel_hinge</leftJoint>",
+                                "<leftFrontJoint>left_wheel_hinge</leftFrontJoint><leftRearJoint>camera_joint</leftRearJoint>")],
+         "r.urdf: 3 driven wheel joints (left_wheel_hinge, camera_joint, right_wheel_hinge): a skid steer; duckiesim "
+         "simulates differential drives (two driven wheels, casters free) only"),
         ("wheel axis zero", [('<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="0 1 0"/>', '<origin rpy="0 0 0" xyz="0.1 0.15 0"/>\n    <axis rpy="0 0 0" xyz="0 0 0"/>')],
          "r.urdf: joint 'left_wheel_hinge': <axis xyz> must not be zero"),
         ("laser tilted", [('<origin rpy="0 0 0" xyz="0.15 0 0.1"/>', '<origin rpy="0 0.5 0" xyz="0.15 0 0.1"/>')],
