@@ -52,30 +52,27 @@ def _glue_pose_values(argv: list[str]) -> list[str]:
     return glued
 
 
-def _pose(text: str) -> tuple[float, float, float]:
-    parts = text.split(",")
+def _numbers(text: str, names: str, finite: bool = True) -> tuple[float, ...]:
+    """``names`` (e.g. "X,Y,YAW") numbers, comma-separated, finite unless told otherwise."""
+    parts, count = text.split(","), len(names.split(","))
+    words = {2: "two", 3: "three"}[count]
     try:
-        if len(parts) != 3:
+        if len(parts) != count:
             raise ValueError
-        pose = tuple(float(p) for p in parts)
+        values = tuple(float(p) for p in parts)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y,YAW (three numbers), got {text!r}") from None
-    if not all(math.isfinite(value) for value in pose):
-        raise argparse.ArgumentTypeError(f"expected X,Y,YAW (three finite numbers), got {text!r}")
-    return pose
+        raise argparse.ArgumentTypeError(f"expected {names} ({words} numbers), got {text!r}") from None
+    if finite and not all(math.isfinite(value) for value in values):
+        raise argparse.ArgumentTypeError(f"expected {names} ({words} finite numbers), got {text!r}")
+    return values
+
+
+def _pose(text: str) -> tuple[float, float, float]:
+    return _numbers(text, "X,Y,YAW")
 
 
 def _point(text: str) -> tuple[float, float]:
-    parts = text.split(",")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        point = (float(parts[0]), float(parts[1]))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y (two numbers), got {text!r}") from None
-    if not all(math.isfinite(value) for value in point):
-        raise argparse.ArgumentTypeError(f"expected X,Y (two finite numbers), got {text!r}")
-    return point
+    return _numbers(text, "X,Y")
 
 
 def _pose_or_unknown(text: str):
@@ -108,14 +105,7 @@ def _log_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _stddev_pair(text: str) -> tuple[float, float]:
-    parts = text.split(",")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        pair = (float(parts[0]), float(parts[1]))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected M,DEG (two numbers), got {text!r}") from None
-    return pair
+    return _numbers(text, "M,DEG", finite=False)  # the replay checks the values, naming its option
 
 
 def _localizer_names() -> list[str]:
