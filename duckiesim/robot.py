@@ -31,6 +31,7 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_WHEEL_TORQUE = 20.0  # N m, when the plugin declares none (Gazebo Sim's drives by velocity)
 DEFAULT_LASER_RATE_HZ = 10.0  # a ray sensor without <update_rate>
+WHEEL_AXIS_COS = math.cos(math.radians(10.0))  # a drive wheel's axis is within 10 degrees of the robot's y
 _PACKAGE_URI = re.compile(r"package://([^/\"'\s]+)/")
 _RAY_SENSOR_TYPES = ("ray", "gpu_ray", "lidar", "gpu_lidar")
 
@@ -584,7 +585,7 @@ def _wheel_joints(urdf_model, declared: _DriveDeclaration, source: str) -> tuple
                                             f"not continuous: a wheel must turn without limits")
         return declared.left, declared.right
     if len(continuous) > 2:  # the wheels among them: those turning about the robot's y axis (not a spinning lidar)
-        continuous = [name for name in continuous if abs(_axis_in_base(urdf_model, name)[1]) >= math.cos(math.radians(10))]
+        continuous = [name for name in continuous if abs(_axis_in_base(urdf_model, name)[1]) >= WHEEL_AXIS_COS]
         if len(continuous) > 2:
             raise RobotDescriptionError(_skid_steer_message(source, continuous))
     if len(continuous) != 2:
@@ -628,13 +629,10 @@ def _wheel_sign(urdf_model, joint_name: str, source: str) -> float:
     """+1 if turning the joint positively rolls the robot forward, -1 if backward: whatever the
     joint's frame and axis, a wheel rolling on the floor moves its hub at omega x (hub - contact),
     forward when the spin axis, in the root frame, points to +y."""
-    joint = urdf_model.joint_map[joint_name]
-    axis = np.asarray(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
-    if not np.linalg.norm(axis) > 0:
+    axis_base = _axis_in_base(urdf_model, joint_name)
+    if not np.linalg.norm(axis_base) > 0:
         raise RobotDescriptionError(f"{source}: joint '{joint_name}': <axis xyz> must not be zero")
-    base_R_joint = urdf_model.get_transform(joint.child, urdf_model.base_link)[:3, :3]
-    axis_base = base_R_joint @ (axis / np.linalg.norm(axis))
-    if abs(axis_base[1]) < math.cos(math.radians(10.0)):
+    if abs(axis_base[1]) < WHEEL_AXIS_COS:
         raise RobotDescriptionError(
             f"{source}: joint '{joint_name}': its axis points ({axis_base[0]:.2f}, {axis_base[1]:.2f}, "
             f"{axis_base[2]:.2f}) in '{urdf_model.base_link}', not across the robot (along y): not a drive wheel")
