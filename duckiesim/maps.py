@@ -6,6 +6,9 @@ Conventions (those of nav_msgs/OccupancyGrid and nav2_map_server):
 - ``origin`` (x, y, yaw) is the pose in ``map`` of the lower-left corner of cell (0, 0); the
   "grid frame" is the frame at that pose, where cell (row, col) spans
   x in [col, col + 1) * resolution and y in [row, row + 1) * resolution.
+- ``convention`` says how the occupied cells relate to the obstacles the grid depicts, which
+  decides where ``grid_to_points`` puts the surfaces (see ``CONVENTIONS``). Map files have no
+  such key: a loaded grid is "overlap", as a laser-built map is.
 - Loading follows nav2_map_server's ``map_io.cpp`` exactly. ROS 1 map_server differs in
   scale mode (99 * ratio truncated, or 1 + 98 * ratio, by version, vs nav2's rint(100 * ratio))
   and raw mode (it applies ``negate`` and stores any value), and agrees on everything else.
@@ -40,6 +43,13 @@ DEFAULT_FREE_THRESH = 0.196
 # map_saver's trinary pixels (negate: 0): occupied black, free near-white, unknown grey.
 _SAVER_PIXEL = {OCCUPIED: 0, FREE: 254, UNKNOWN: 205}
 _REQUIRED_KEYS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
+# How a grid's occupied cells relate to the obstacles it depicts:
+# - "overlap": a cell is occupied if it overlaps an obstacle (laser mapping, rasterize_polygons'
+#   default): the true surface lies up to half a cell inside the occupied cells;
+# - "centre": a cell is occupied if its centre is inside an obstacle;
+# - "cells": the obstacles are the occupied cells themselves (the grid a world was built from,
+#   for that world: world_from_map): the cell faces are the surfaces.
+CONVENTIONS = ("overlap", "centre", "cells")
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,6 +63,7 @@ class OccupancyGrid:
     occupied_thresh: float = DEFAULT_OCCUPIED_THRESH
     free_thresh: float = DEFAULT_FREE_THRESH
     mode: str = "trinary"
+    convention: str = "overlap"  # one of CONVENTIONS; not stored in map files
 
     def __post_init__(self):
         occupancy = np.array(self.occupancy, dtype=np.int8, copy=True)
@@ -70,6 +81,8 @@ class OccupancyGrid:
                 f"{self.occupied_thresh}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.convention not in CONVENTIONS:
+            raise ValueError(f"convention must be one of {CONVENTIONS}, got {self.convention!r}")
         object.__setattr__(self, "occupancy", occupancy)
         object.__setattr__(self, "resolution", float(self.resolution))
         yaw = origin[2] if -math.pi <= origin[2] < math.pi else se2.wrap_angle(origin[2])
@@ -83,9 +96,9 @@ class OccupancyGrid:
             return NotImplemented
         return (np.array_equal(self.occupancy, other.occupancy)
                 and (self.resolution, self.origin, self.negate, self.occupied_thresh,
-                     self.free_thresh, self.mode)
+                     self.free_thresh, self.mode, self.convention)
                 == (other.resolution, other.origin, other.negate, other.occupied_thresh,
-                    other.free_thresh, other.mode))
+                    other.free_thresh, other.mode, other.convention))
 
     __hash__ = None
 
@@ -546,7 +559,7 @@ def rasterize_polygons(polygons=(), circles=(), resolution: float = 0.05, bounds
         occupied[rows[inside], cols[inside]] = True
 
     occupancy = np.where(occupied, OCCUPIED, FREE).astype(np.int8)
-    return OccupancyGrid(occupancy=occupancy, resolution=resolution, origin=(x_min, y_min, 0.0))
+    return OccupancyGrid(occupancy=occupancy, resolution=resolution, origin=(x_min, y_min, 0.0), convention=rule)
 
 
 def sample_surface_points(polygons=(), circles=(), spacing: float = 0.01) -> np.ndarray:
@@ -591,19 +604,30 @@ def signed_distance(points, polygons=(), circles=()) -> np.ndarray:
 # --- grid geometry ---------------------------------------------------------------------------
 
 
-def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_per_face: int = 1,
+def grid_to_points(grid: OccupancyGrid, *, convention: str | None = None, samples_per_face: int | None = None,
                    normal_sigma_cells: float = 1.5, surface_offset_m: float = 0.0) -> np.ndarray:
     """(N, 2) map-frame points on the obstacle surfaces seen from free space, for scan matching.
 
     One point (or ``samples_per_face``) per face between an occupied cell and a free neighbour,
-    moved to where the true surface is on average:
-    - ``convention="centre"`` (cell occupied iff its centre is inside an obstacle): the face
+    moved to where the true surface is on average, by the grid's convention (``convention``,
+    default ``grid.convention``; see ``CONVENTIONS``):
+    - ``"cells"`` (the obstacles are the occupied cells: a world built from the grid): the points
+      are on the surface; nothing is moved. By default ``CELLS_POINT_SPACING_M`` apart, at least
+      two a face (``samples_per_face``): the face midpoints of a 45-degree staircase are collinear,
+      so a line fitted through them would stand for faces up to res/(2 sqrt 2) off it (quarter
+      points show the steps), and a wall one or two cells thick keeps its two faces apart in a
+      line fit over a few centimetres. Faces toward unknown cells next to free space count too
+      (``SEE_THROUGH_UNKNOWN_M``).
+    - ``"centre"`` (cell occupied iff its centre is inside an obstacle): the face
       midpoint, halfway between an occupied and a free centre, is unbiased.
-    - ``convention="overlap"`` (occupied iff the cell overlaps an obstacle, as laser mapping and
+    - ``"overlap"`` (occupied iff the cell overlaps an obstacle, as laser mapping and
       ``rasterize_polygons`` make): such a grid samples the obstacle grown by the cell square,
       whose outline lies h(n) = res/2 (|nx| + |ny|) further out along the surface normal n; each
       face midpoint is pulled back by h(n), with n from the gradient of the smoothed grid.
       (Plain occupied-cell centres are biased toward free space by res/2 min(|nx|, |ny|).)
+    ``surface_offset_m`` moves every point that much further into the obstacle along its normal
+    (a laser-built map's walls stand about one range stddev toward free space): it is the
+    caller's to give, for a map built by a laser, and 0 for any other.
 
     Measured on 36 random boxes and discs (tests/test_maps.py), signed distance to the true
     surface (+ = in free space), overlap grids, these points vs plain boundary-cell centres:
@@ -612,15 +636,23 @@ def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_
     "centre" grids with convention="centre": mean +0.6 / -0.2 mm (centres: -22 / -9.5 mm).
     What remains is zero-mean over walls but constant along each one: a wall along a grid axis
     keeps its sub-cell offset, uniform in +-res/2 (rms res/sqrt(12): 14 mm at 0.05 m, 6 mm at
-    0.02 m), which no binary grid can recover. Using the wrong convention costs ~res/2.
+    0.02 m), which no binary grid can recover. Using the wrong convention costs ~res/2: the
+    "overlap" pull-back on a world built from the cells moves an axis-aligned wall res/2 into it
+    (25 mm at 0.05 m), which a laser in that world sees as a constant bias.
     Grids from ``mapping.OccupancyMapper`` (exact scans from 60 poses) follow "overlap" less
     the cells that only graze an obstacle, which beams clear: points 4.4 mm inside obstacles at
     both 0.05 and 0.02 m with its default increments, 1.5 mm with l_free = -0.1.
     """
-    if convention not in ("overlap", "centre"):
-        raise ValueError(f"convention must be 'overlap' or 'centre', got {convention!r}")
+    convention = grid.convention if convention is None else convention
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
+    if samples_per_face is None:
+        samples_per_face = 1 if convention != "cells" else max(
+            2, int(math.ceil(grid.resolution / CELLS_POINT_SPACING_M - 1e-9)))
     # surface_offset_m: extra shift into the obstacle along the surface normal (see below)
     occupied, free = grid.occupied, grid.free
+    if convention == "cells":
+        free = _seen_through(grid)
     # Faces in grid-cell units (cell (r, c) spans u in [c, c+1), v in [r, r+1)): midpoint, the
     # axis the face runs along, and the indices of the occupied and free cells it separates.
     faces = []
@@ -674,6 +706,25 @@ def grid_to_points(grid: OccupancyGrid, *, convention: str = "overlap", samples_
         points = points[:, None, :] + offsets[None, :, None] * directions[:, None, :]
         points = points.reshape(-1, 2)
     return se2.transform_points(grid.origin, points * grid.resolution)
+
+
+# Unknown cells have no walls in a world built from the cells, so a laser in free space sees the
+# faces behind the unknown cells next to it (a laser-built map's unknown pockets at wall faces:
+# 1-3 cells). Faces behind unknown cells farther from free space are the back faces of walls
+# (laser-built walls are 1-2 cells thick, unknown behind): the laser never sees them, and as
+# points they would lie a cell or two behind the front face, where a local line fit mixes the two.
+SEE_THROUGH_UNKNOWN_M = 0.2
+CELLS_POINT_SPACING_M = 0.01  # "cells" points along a face (the registration fits lines to 10)
+
+
+def _seen_through(grid: OccupancyGrid) -> np.ndarray:
+    """Non-occupied cells a laser in free space sees the faces behind: free cells, and unknown
+    ones within SEE_THROUGH_UNKNOWN_M of free space through non-occupied cells."""
+    steps = int(math.ceil(SEE_THROUGH_UNKNOWN_M / grid.resolution - 1e-9))
+    if steps == 0 or not grid.unknown.any():
+        return grid.free
+    return ndimage.binary_dilation(grid.free, structure=np.ones((3, 3), dtype=bool), iterations=steps,
+                                   mask=~grid.occupied)
 
 
 def raycast_grid(grid: OccupancyGrid, map_T_sensor, angles, range_max: float, *,
@@ -794,8 +845,7 @@ def beams_through_walls(grid: OccupancyGrid, map_T_laser, ranges, angles, margin
     inside = samples[None, :] < reach[:, None]
     x = map_T_laser[0] + np.cos(a)[:, None] * samples[None, :]
     y = map_T_laser[1] + np.sin(a)[:, None] * samples[None, :]
-    column = np.floor((x - grid.origin[0]) / grid.resolution).astype(np.int64)
-    row = np.floor((y - grid.origin[1]) / grid.resolution).astype(np.int64)
+    row, column = (cells.reshape(x.shape) for cells in grid.world_to_cell(np.column_stack([x.ravel(), y.ravel()])))
     on_grid = inside & (column >= 0) & (column < grid.width) & (row >= 0) & (row < grid.height)
     occupied = np.zeros_like(on_grid)
     occupied[on_grid] = grid.occupied[row[on_grid], column[on_grid]]

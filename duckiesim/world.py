@@ -254,7 +254,7 @@ def _first_line(error: BaseException) -> str:
 def _obstacles(model: mujoco.MjModel, data: mujoco.MjData, laser_height: float) -> list[Obstacle]:
     obstacles = []
     for geom_id in range(model.ngeom):
-        if model.geom_bodyid[geom_id] != 0 or model.geom_group[geom_id] == ROBOT_GEOM_GROUP:
+        if model.body_weldid[model.geom_bodyid[geom_id]] != 0 or model.geom_group[geom_id] == ROBOT_GEOM_GROUP:
             continue
         kind = model.geom_type[geom_id]
         center = data.geom_xpos[geom_id]

@@ -1,13 +1,28 @@
-"""A world from a ROS map: occupied cells extruded into walls, merged into rectangles.
+"""A world from a ROS map: occupied cells extruded into walls, exactly.
 
 ``--world building.yaml`` loads the map (map_server semantics), covers its occupied cells exactly
 with axis-aligned rectangles (so a 2000 x 2000 building map stays within a few thousand geoms),
 extrudes each into a 0.5 m box, and puts the spawn site at the free spot farthest from any wall or
 unknown cell. Unknown cells get no walls: the map says nothing about them.
+
+The boxes are grouped into static bodies of at most ``BODY_LEAF`` boxes by a k-d split of their
+centres (``walls="bodies"``). ``mj_multiRay`` tests every geom of the world body on every ray
+(3.4 us per geom per 720-beam scan), but a body's geoms only on the rays that meet its bounding
+sphere: with 64 boxes a body, a 2,800-box building scans in 2.55 ms instead of 5.50 ms, the
+Intel lab map in 4.1 ms instead of 10.2 ms (``duckiesim.laser_cost`` has the measurements, and
+the options not kept). The ranges are the same boxes' ranges. Static bodies cost the physics
+step a broad phase (77 us against 41 us for 2,800 boxes): per 40 Hz scan, with 12.5 steps,
+3.5 ms against 6.0 ms.
+
+The world's obstacles (``world.World.obstacles``: drawing, mapping, clutter) are read from the
+compiled model; ``duckiesim.world`` takes those of geoms on the world body, so the walls are
+grouped only when it also takes the geoms of bodies welded to the world (probed once); until then
+the walls stay on the world body (``walls="boxes"``), as before.
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import mujoco
@@ -16,36 +31,92 @@ import numpy as np
 from duckiesim import se2
 from duckiesim.errors import MapError
 from duckiesim.limits import MAX_WORLD_GEOMS
-from duckiesim.maps import free_spot, load_map, occupied_rectangles
+from duckiesim.maps import OccupancyGrid, free_spot, load_map, occupied_rectangles
 
 WALL_HEIGHT = 0.5
 SPAWN_CLEARANCE_M = 0.35  # the robot's footprint reaches 0.25 m from base_link, plus a margin
+BODY_LEAF = 64  # boxes a body holds at most (measured: 16-512; 64 scans fastest, see laser_cost)
+WALLS = ("bodies", "boxes")
 
 
-def spec_from_map(yaml_path: Path | str) -> mujoco.MjSpec:
+def spec_from_map(yaml_path: Path | str, walls: str | None = None) -> mujoco.MjSpec:
+    """The world of a map: ``walls`` "bodies" (grouped into static bodies), "boxes" (all on the
+    world body), or None: "bodies" where the world's obstacles include static bodies' geoms."""
+    if walls is None:
+        walls = "bodies" if static_bodies_are_obstacles() else "boxes"
+    if walls not in WALLS:
+        raise ValueError(f"walls must be one of {WALLS}, got {walls!r}")
     grid = load_map(yaml_path, require_occupied=True)
-    spec = mujoco.MjSpec()
-    spec.modelname = Path(yaml_path).stem
-    x0, y0, yaw = grid.origin
-    centre = se2.transform_points(grid.origin, np.array([[grid.width_m / 2, grid.height_m / 2]]))[0]
-    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE,
-                            size=[grid.width_m / 2 + 1, grid.height_m / 2 + 1, 0.1],
-                            pos=[centre[0], centre[1], 0.0])
     rectangles = occupied_rectangles(grid)
+    if grid.origin[2] == 0.0:  # occupied_rectangles gives these in map: back to the grid's frame
+        rectangles = rectangles - np.array([grid.origin[0], grid.origin[1]] * 2)
     if len(rectangles) > MAX_WORLD_GEOMS:
         raise MapError(f"{yaml_path}: its occupied cells make {len(rectangles):,} walls, more than the "
                        f"{MAX_WORLD_GEOMS:,} a world may have (a speckled map? clean it, or give it as --map "
                        f"of a world drawn in MJCF)")
-    # with a rotated origin the rectangles are in the grid's own frame: place them through it
-    grid_frame = yaw != 0.0
-    quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-    for index, (x_min, y_min, x_max, y_max) in enumerate(rectangles):
-        middle = np.array([[0.5 * (x_min + x_max), 0.5 * (y_min + y_max)]])
-        if grid_frame:
-            middle = se2.transform_points(grid.origin, middle)
-        spec.worldbody.add_geom(name=f"cells_{index}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                                pos=[middle[0, 0], middle[0, 1], WALL_HEIGHT / 2], quat=quat,
-                                size=[0.5 * (x_max - x_min), 0.5 * (y_max - y_min), WALL_HEIGHT / 2])
     spawn_x, spawn_y = free_spot(grid, SPAWN_CLEARANCE_M, source=str(yaml_path))
+    spec = mujoco.MjSpec()
+    spec.modelname = Path(yaml_path).stem
+    centre = se2.transform_points(grid.origin, np.array([[grid.width_m / 2, grid.height_m / 2]]))[0]
+    half_diagonal = 0.5 * np.hypot(grid.width_m, grid.height_m)  # covers the map at any origin yaw
+    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE,
+                            size=[half_diagonal + 1, half_diagonal + 1, 0.1], pos=[centre[0], centre[1], 0.0])
+    groups = kd_groups(rectangles, BODY_LEAF) if walls == "bodies" else [np.arange(len(rectangles))]
+    _add_walls(spec, grid, rectangles, groups, in_bodies=walls == "bodies")
     spec.worldbody.add_site(name="spawn", pos=[spawn_x, spawn_y, 0.0])
     return spec
+
+
+def _add_walls(spec: mujoco.MjSpec, grid: OccupancyGrid, rectangles: np.ndarray, groups, in_bodies: bool) -> None:
+    """One box per rectangle (in the grid's frame), named ``cells_<index>``, placed through the
+    map's origin; each group of them in a static body posed at the group's middle (or all on the
+    world body)."""
+    yaw = grid.origin[2]
+    quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    middles = 0.5 * (rectangles[:, :2] + rectangles[:, 2:])  # grid frame
+    halves = 0.5 * (rectangles[:, 2:] - rectangles[:, :2])
+    for number, index in enumerate(groups):
+        if in_bodies:
+            low, high = rectangles[index, :2].min(axis=0), rectangles[index, 2:].max(axis=0)
+            anchor = 0.5 * (low + high)
+            place = se2.transform_points(grid.origin, anchor[None])[0]
+            parent = spec.worldbody.add_body(name=f"walls_{number}", pos=[place[0], place[1], 0.0], quat=quat)
+            local, local_quat = middles[index] - anchor, [1.0, 0.0, 0.0, 0.0]
+        else:
+            parent, local_quat = spec.worldbody, quat
+            local = se2.transform_points(grid.origin, middles[index])
+        for i, (x, y), (hx, hy) in zip(index.tolist(), local.tolist(), halves[index].tolist()):
+            parent.add_geom(name=f"cells_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[x, y, WALL_HEIGHT / 2],
+                            quat=local_quat, size=[hx, hy, WALL_HEIGHT / 2])
+
+
+def kd_groups(rectangles: np.ndarray, leaf: int) -> list[np.ndarray]:
+    """Indices of the rectangles in groups of at most ``leaf``: halved at the median of their
+    centres along the longer side of each group's extent, recursively (compact groups, so that
+    a body's bounding sphere is small)."""
+    centres = 0.5 * (rectangles[:, :2] + rectangles[:, 2:])
+    pending, groups = [np.arange(len(rectangles))], []
+    while pending:
+        index = pending.pop()
+        if len(index) <= leaf:
+            groups.append(index)
+            continue
+        spread = centres[index].max(axis=0) - centres[index].min(axis=0)
+        order = index[np.argsort(centres[index, int(np.argmax(spread))], kind="stable")]
+        pending += [order[len(order) // 2:], order[:len(order) // 2]]
+    return groups
+
+
+@functools.cache
+def static_bodies_are_obstacles() -> bool:
+    """Whether ``duckiesim.world`` takes the geoms of static bodies (welded to the world) as the
+    world's obstacles, as it does the world body's: a box in a static body, compiled, asked."""
+    from duckiesim import world
+
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_body(name="probe", pos=[1.0, 0.0, 0.0]).add_geom(
+        type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.1, 0.1, WALL_HEIGHT / 2], pos=[0.0, 0.0, WALL_HEIGHT / 2])
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    return len(world._obstacles(model, data, WALL_HEIGHT / 2)) == 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -382,6 +383,81 @@ def test_grid_to_points_respects_origin_and_samples():
                   | np.isclose(grid_points, 0.225) | np.isclose(grid_points, 0.275))
 
 
+def _cell_union_distance(grid, points):
+    """Distance (grid frame, m) of map points to the boundary of the union of occupied cells,
+    computed from the cells themselves: the nearest occupied-cell face bordering a non-occupied
+    cell."""
+    res = grid.resolution
+    uv = se2.transform_points(se2.inverse(grid.origin), points) / res
+    occupied = np.pad(grid.occupied, 1)
+    segments = []  # faces between an occupied and a non-occupied cell, grid units (unpadded)
+    rows, cols = np.nonzero(occupied[:, 1:] != occupied[:, :-1])
+    segments += [((c, r - 1), (c, r)) for r, c in zip(rows, cols)]
+    rows, cols = np.nonzero(occupied[1:, :] != occupied[:-1, :])
+    segments += [((c - 1, r), (c, r)) for r, c in zip(rows, cols)]
+    a, b = (np.array([seg[k] for seg in segments], dtype=float) for k in (0, 1))
+    rel = uv[:, None, :] - a[None]
+    t = np.clip((rel * (b - a)).sum(-1) / ((b - a) ** 2).sum(-1), 0.0, 1.0)
+    return np.linalg.norm(rel - t[..., None] * (b - a), axis=-1).min(axis=1) * res
+
+
+def _hand_made_grid(resolution, origin):
+    """A room with a staircase (a diagonal wall), an L-shaped block, a lone cell, an unknown
+    outside and unknown pockets one and two cells deep in a wall face."""
+    n = int(round(3.0 / resolution))
+    occupancy = np.full((n, n), maps.UNKNOWN, dtype=np.int8)
+    occupancy[2:-2, 2:-2] = maps.FREE
+    occupancy[2:5, 2:-2] = occupancy[-5:-2, 2:-2] = 100  # walls 3 cells thick
+    occupancy[2:-2, 2:5] = occupancy[2:-2, -5:-2] = 100
+    k = n // 3
+    for i in range(k):  # staircase
+        occupancy[k + i, k + i] = 100
+    occupancy[2 * k:2 * k + 3, k:k + 6] = occupancy[2 * k:2 * k + 6, k:k + 2] = 100  # L
+    occupancy[n // 2, 2 * k] = 100  # a lone cell
+    occupancy[-5, n // 2] = occupancy[-5:-3, n // 2 + 3] = maps.UNKNOWN  # pockets in the north wall
+    return OccupancyGrid(occupancy, resolution, origin=origin)
+
+
+@pytest.mark.parametrize("resolution, origin", [(0.01, (0.0, 0.0, 0.0)), (0.05, (-3.3, 7.21, 0.0)),
+                                                (0.1, (-12.5, -4.0, 0.7)), (0.02, (4.0, -6.5, -2.6))])
+def test_grid_to_points_cells_convention_lies_on_the_cell_faces(resolution, origin):
+    # A world built from the grid is its occupied cells: "cells" points lie on their faces,
+    # unknown pockets at a wall face included (a laser sees through them), back faces not.
+    grid = dataclasses.replace(_hand_made_grid(resolution, origin), convention="cells")
+    dense = maps.grid_to_points(grid)
+    assert np.all(_cell_union_distance(grid, dense) < 1e-9 * max(1.0, abs(origin[0]) + abs(origin[1])))
+    assert np.array_equal(dense, maps.grid_to_points(grid, convention="cells"))
+    points = maps.grid_to_points(grid, samples_per_face=1)  # the face midpoints
+    # by default about 1 cm apart, at least two a face
+    assert len(dense) == len(points) * max(2, int(np.ceil(resolution / 0.01 - 1e-9)))
+    # every face between an occupied and a free cell has its point, and the pockets' faces too
+    occupied, free = grid.occupied, grid.free
+    faces = int((occupied[:, :-1] & free[:, 1:]).sum() + (free[:, :-1] & occupied[:, 1:]).sum()
+                + (occupied[:-1, :] & free[1:, :]).sum() + (free[:-1, :] & occupied[1:, :]).sum())
+    assert len(points) == faces + 3 + 5  # pockets: their far faces and their sides (1 + 2, 1 + 4)
+    # the outer walls' back faces (toward the unknown outside) have no points
+    uv = se2.transform_points(se2.inverse(grid.origin), points) / resolution
+    assert uv.min() > 2.5 and uv.max() < grid.width - 2.5  # the outer faces are at 2 and width - 2
+    # The overlap pull-back (a laser-built map's) moves an axis-aligned wall half a cell into it.
+    overlap = maps.grid_to_points(dataclasses.replace(grid, convention="overlap"))
+    west_face = np.abs(se2.transform_points(se2.inverse(grid.origin), overlap)[:, 0] / resolution - 5.0) < 0.6
+    pulled = se2.transform_points(se2.inverse(grid.origin), overlap)[west_face, 0] / resolution
+    assert np.median(pulled) == pytest.approx(4.5, abs=0.01)
+
+
+def test_grid_convention_defaults_and_checks():
+    grid = maps.rasterize_polygons([box(0.5, 0.5, 0.3, 0.3)], [], 0.1, (0, 0, 1, 1), rule="centre")
+    assert grid.convention == "centre"
+    assert np.array_equal(maps.grid_to_points(grid), maps.grid_to_points(grid, convention="centre"))
+    assert maps.rasterize_polygons([box(0.5, 0.5, 0.3, 0.3)], [], 0.1, (0, 0, 1, 1)).convention == "overlap"
+    assert OccupancyGrid(np.zeros((2, 2)), 0.1).convention == "overlap"
+    assert OccupancyGrid(np.zeros((2, 2)), 0.1) != OccupancyGrid(np.zeros((2, 2)), 0.1, convention="cells")
+    with pytest.raises(ValueError, match="convention"):
+        OccupancyGrid(np.zeros((2, 2)), 0.1, convention="corner")
+    with pytest.raises(ValueError, match="convention"):
+        maps.grid_to_points(grid, convention="corner")
+
+
 def box_room_grid(origin=(0.0, 0.0, 0.0)):
     """10 x 8 m at 0.1 m: walls fill x < 0.5, x >= 9.5, y < 0.5, y >= 7.5, a pillar cell block
     x 6.0..6.5, y 2.0..2.5."""
@@ -522,3 +598,19 @@ def test_beams_through_walls_hand_computed():
                                   [False, True, False, False, False, True])
     # beams with no return are not judged
     assert beams_through_walls(grid, laser, np.array([np.inf, np.nan]), np.zeros(2)).shape == (0,)
+
+
+def test_beams_through_walls_on_a_rotated_grid():
+    # The same wall and beams as above, the grid and everything in it turned and moved: the
+    # cells a beam crosses are found through the grid's frame.
+    from duckiesim.maps import beams_through_walls
+
+    occupancy = np.zeros((100, 100), dtype=np.int8)
+    occupancy[:, 50] = 100
+    origin = (-3.0, 4.5, 2.2)
+    grid = OccupancyGrid(occupancy=occupancy, resolution=0.1, origin=origin)
+    laser = se2.compose(origin, np.array([2.0, 5.0, 0.0]))
+    angles = np.array([0.0, 0.0, 0.0, np.pi, np.pi / 2, 0.1])
+    ranges = np.array([3.0, 4.0, 3.15, 1.5, 4.0, 4.0])
+    np.testing.assert_array_equal(beams_through_walls(grid, laser, ranges, angles, margin_m=0.2),
+                                  [False, True, False, False, False, True])

@@ -113,7 +113,8 @@ def test_the_log_keeps_every_record_across_chunks():
     log = RunLog(beams=4)
     for index in range(count):
         frame = SimpleNamespace(stamp=0.025 * index, map_T_base=poses[index], odom_T_base=-poses[index],
-                                ranges=np.full(4, index, np.float32), map_T_laser=poses[index] + 1)
+                                ranges=np.full(4, index, np.float32), map_T_laser=poses[index] + 1,
+                                touching="wall" if index % 3 == 0 else "")
         estimate = Estimate(poses[index] * 2, covariances[index], index % 2 == 0, ("tracking", "lost")[index % 2])
         log.append(frame, estimate, save_scans=True, cpu_s=1e-3 * index)
     assert len(log) == count
@@ -124,6 +125,7 @@ def test_the_log_keeps_every_record_across_chunks():
     np.testing.assert_array_equal(log.ranges[:, 0], np.arange(count, dtype=np.float32))
     assert list(log.health[:3]) == ["tracking", "lost", "tracking"] and log.corrected.sum() == (count + 1) // 2
     np.testing.assert_allclose(log.stamps, 0.025 * np.arange(count))
+    np.testing.assert_array_equal(log.touching, np.arange(count) % 3 == 0)
 
 
 def test_a_route_that_ends_before_the_duration_says_so(tmp_path, capsys):

@@ -89,13 +89,23 @@ class LocalizationMap:
     ``grid`` is a ``maps.OccupancyGrid``. ``built_by_laser_stddev_m`` is the range noise of the
     laser that built the map (a laser-built wall stands about that far into free space), None for
     a map rasterized from exact geometry; ``surface_stddev_m`` is the map's surface error as
-    ``duckiesim map`` measured it against the true world, None when unknown.
+    ``duckiesim map`` measured it against the true world, None when unknown; ``surface_offset_m``
+    how far its surfaces stand into free space as ``duckiesim map`` measured it (None: take
+    ``built_by_laser_stddev_m``, a first guess that a noisier laser's walls fall short of).
     """
 
     grid: Any
     label: str
     built_by_laser_stddev_m: float | None = None
     surface_stddev_m: float | None = None
+    surface_offset_m: float | None = None
+
+    @property
+    def surface_pull_back_m(self) -> float:
+        """How far the grid's surfaces are moved back into the walls for matching."""
+        if self.surface_offset_m is not None:
+            return self.surface_offset_m
+        return self.built_by_laser_stddev_m or 0.0
 
     @property
     def rasterized(self) -> bool:
