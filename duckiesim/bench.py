@@ -263,11 +263,170 @@ def bench_global_search(quick: bool) -> dict:
             "global_search_office_s_max": float(np.max(seconds))}
 
 
+# ekf-icp's per-scan path, stage by stage: (object, method, stage). Each stage is timed exclusive of
+# the stages called inside it, so the stages add up to the whole scan.
+EKF_ICP_STAGES = (
+    ("localizer", "step", "localizer_glue"),  # health, counters, the estimate: what no other stage holds
+    ("localizer", "correct", "localizer_glue"),
+    ("localizer", "_scan_points", "scan_to_points"),
+    ("localizer", "_predict", "prediction"),
+    ("registration", "register", "registration_setup"),  # checks, valid beams, the first gate
+    ("registration", "_align", "coarse_alignment"),  # kiss-icp, only when the prediction is uncertain
+    ("registration", "_nearest", "nearest_surface_lookup"),
+    ("registration", "_refine", "gauss_newton"),  # the point-to-line steps, less their lookups
+    ("registration", "_judge", "covariance_and_judging"),
+    ("localizer", "_fuse", "ekf_update"),
+    ("localizer", "_reanchor", "ekf_update"),
+    ("localizer", "_sees_through_walls", "health_and_see_through"),
+    ("localizer", "_after_step", "health_and_see_through"),
+    ("localizer", "_relocalize", "recovery"),
+)
+# ... and the rest of the run loop around it
+LOOP_STAGES = (("lidar", "scan", "laser"), ("simulation", "advance_to_next_scan", "physics"),
+               ("driver", "command", "driver"))
+
+
+class StageClock:
+    """Wraps methods of objects so that each call's time is added to its stage, less the time of
+    the wrapped calls inside it (so nested stages never count twice)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._inner: list[float] = []
+        self._undo: list = []
+
+    def wrap(self, owner, attribute: str, stage: str) -> None:
+        original = getattr(owner, attribute)
+        inner, seconds = self._inner, self.seconds
+        seconds.setdefault(stage, 0.0)
+
+        def timed(*args, **kwargs):
+            began = time.perf_counter()
+            inner.append(0.0)
+            try:
+                return original(*args, **kwargs)
+            finally:
+                elapsed = time.perf_counter() - began
+                seconds[stage] += elapsed - inner.pop()
+                if inner:
+                    inner[-1] += elapsed
+
+        had = attribute in vars(owner)
+        previous = vars(owner).get(attribute)
+        setattr(owner, attribute, timed)
+        self._undo.append((owner, attribute, had, previous))
+
+    def restore(self) -> None:
+        for owner, attribute, had, previous in reversed(self._undo):
+            if had:
+                setattr(owner, attribute, previous)
+            else:
+                delattr(owner, attribute)
+        self._undo.clear()
+
+
+def bench_stages(quick: bool) -> dict:
+    """Where an ekf-icp scan's time goes (default world, shipped map): the localizer's stages and the
+    run loop's (laser, physics, driver, logging), as microseconds per scan, from one run with every
+    stage timed (the timers add about a microsecond a call, so this run's total is a little above
+    the untimed figures of bench_localizer)."""
+    from duckiesim import runner
+    from duckiesim.config import RunConfig
+
+    duration = 10.0 if quick else 60.0
+    setup = runner.prepare(RunConfig(duration=duration, localizer="ekf-icp"))
+    clock = StageClock()
+    owners = {"localizer": setup.localizer, "registration": setup.localizer.registration,
+              "lidar": setup.simulation.lidar, "simulation": setup.simulation, "driver": setup.driver}
+    for owner, attribute, stage in EKF_ICP_STAGES + LOOP_STAGES:
+        clock.wrap(owners[owner], attribute, stage)
+    clock.wrap(runner.RunLog, "append", "logging")
+    try:
+        log, _, wall = runner.execute(setup, progress=False)
+    finally:
+        clock.restore()
+    scans = max(len(log.stamps), 1)
+    localizer_stages = sorted({stage for _, _, stage in EKF_ICP_STAGES})
+    per_scan = {stage: 1e6 * seconds / scans for stage, seconds in clock.seconds.items()}
+    localizer_total = sum(per_scan[stage] for stage in localizer_stages)
+    figures = {f"stage_{stage}_us_per_scan": per_scan[stage] for stage in localizer_stages}
+    figures["stage_localizer_total_us_per_scan"] = localizer_total
+    figures.update({f"stage_{stage}_us_per_scan": per_scan[stage] for _, _, stage in LOOP_STAGES})
+    figures["stage_logging_us_per_scan"] = per_scan["logging"]
+    figures["stage_loop_rest_us_per_scan"] = 1e6 * wall / scans - sum(per_scan.values())
+    counters = setup.localizer.counters()
+    figures["stage_run_corrections_applied"] = counters["corrections_applied"]
+    figures["stage_run_scans"] = scans
+    return figures
+
+
+def map_world(folder: Path, resolution: float = 0.05) -> Path:
+    """A world made from a map (world_from_map: occupied cells become boxes): the default world's
+    geometry rasterized into a ``resolution`` grid, saved in ``folder``; returns the map's yaml."""
+    from duckiesim.maps import save_map
+    from duckiesim.robot import load_robot
+    from duckiesim.world import build_world, reference_grid
+
+    grid = reference_grid(build_world(load_robot(), "default"), resolution)
+    return save_map(grid, Path(folder) / f"default-{resolution:g}m")
+
+
+def bench_worlds(quick: bool) -> dict:
+    """ekf-icp per scan (wall, as bench_localizer) and the whole run's realtime factor on the office
+    world (its shipped map, the explore route) and on a world made from a 0.05 m map (localized on
+    that map), beside the default world's figures."""
+    import tempfile
+
+    from duckiesim.config import RunConfig
+    from duckiesim.runner import execute, prepare, summarize
+
+    duration = 10.0 if quick else 60.0
+    figures = {}
+    with tempfile.TemporaryDirectory(prefix="duckiesim-bench-") as folder:
+        worlds = {"office": RunConfig(world="office", trajectory="explore", duration=duration, localizer="ekf-icp"),
+                  "map005": RunConfig(world=str(map_world(Path(folder))), duration=duration, localizer="ekf-icp")}
+        for key, config in worlds.items():
+            began = time.perf_counter()
+            setup = prepare(config)
+            prepare_s = time.perf_counter() - began
+            localizer, step_seconds = setup.localizer, []
+            original = localizer.step
+
+            def timed_step(measurement, original=original, step_seconds=step_seconds):
+                began = time.perf_counter()
+                estimate = original(measurement)
+                step_seconds.append(time.perf_counter() - began)
+                return estimate
+
+            localizer.step = timed_step
+            log, _, wall = execute(setup, progress=False)
+            metrics = summarize(setup, log, wall)
+            step_us = np.array(step_seconds) * 1e6
+            figures.update({f"world_{key}_localize_ekf_icp_us_median": float(np.median(step_us)),
+                            f"world_{key}_localize_ekf_icp_us_p95": float(np.percentile(step_us, 95)),
+                            f"world_{key}_run_ekf_icp_realtime_factor": duration / wall,
+                            f"world_{key}_prepare_s": prepare_s,
+                            f"world_{key}_geoms": int(setup.simulation.model.ngeom),
+                            f"world_{key}_map_resolution_m": float(setup.localization_map.grid.resolution),
+                            f"world_{key}_surface_lookup": localizer.registration.surface_lookup,
+                            f"world_{key}_ekf_icp_ate_rmse_m": metrics["ate_rmse_m"],
+                            f"world_{key}_ekf_icp_nees_mean": metrics["nees_mean"],
+                            f"world_{key}_ekf_icp_corrections_applied": metrics["corrections_applied"],
+                            f"world_{key}_scans": len(log.stamps)})
+    return figures
+
+
 def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures = {}
     figures.update(bench_laser(quick))
     figures.update(bench_run(quick))
     figures.update(bench_localizer(quick))
+    # the per-scan budget as ratios to the raw 720-beam mj_multiRay of this same process: what travels
+    raw = figures["multiray_raw_us"]
+    figures["localize_ekf_icp_over_multiray_raw_median"] = figures["localize_ekf_icp_us_median"] / raw
+    figures["localize_ekf_icp_over_multiray_raw_p95"] = figures["localize_ekf_icp_us_p95"] / raw
+    figures.update(bench_stages(quick))
+    figures.update(bench_worlds(quick))
     figures.update(bench_replay(quick, figures))
     figures.update(bench_mapping(quick))
     figures.update(bench_global_search(quick))

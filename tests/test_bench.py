@@ -26,6 +26,29 @@ def test_bench_writes_all_figures(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "laser_vs_raw_ratio" in out
 
+    # the per-scan budget of ekf-icp, stage by stage, adding up to its total; every scan corrected
+    stages = [f"stage_{stage}_us_per_scan" for stage in
+              ("scan_to_points", "prediction", "registration_setup", "nearest_surface_lookup", "gauss_newton",
+               "covariance_and_judging", "ekf_update", "health_and_see_through", "localizer_glue")]
+    for key in stages + ["stage_laser_us_per_scan", "stage_physics_us_per_scan", "stage_logging_us_per_scan",
+                         "stage_driver_us_per_scan", "localize_ekf_icp_over_multiray_raw_median"]:
+        assert math.isfinite(figures[key]) and figures[key] > 0, key
+        assert key in out
+    localizer_stages = [key for key in figures if key.startswith("stage_") and key.endswith("_us_per_scan")
+                        and key.split("stage_")[1].split("_us_per_scan")[0] in
+                        {"scan_to_points", "prediction", "registration_setup", "coarse_alignment",
+                         "nearest_surface_lookup", "gauss_newton", "covariance_and_judging", "ekf_update",
+                         "health_and_see_through", "localizer_glue", "recovery"}]
+    assert math.isclose(sum(figures[key] for key in localizer_stages), figures["stage_localizer_total_us_per_scan"])
+    assert figures["stage_run_corrections_applied"] == figures["stage_run_scans"] == 400
+    # the office world and a world made from a 0.05 m map
+    for world, resolution in (("office", 0.02), ("map005", 0.05)):
+        assert figures[f"world_{world}_map_resolution_m"] == resolution
+        assert figures[f"world_{world}_surface_lookup"] == "table"
+        for figure in ("localize_ekf_icp_us_median", "localize_ekf_icp_us_p95", "run_ekf_icp_realtime_factor"):
+            assert math.isfinite(figures[f"world_{world}_{figure}"]) and figures[f"world_{world}_{figure}"] > 0
+        assert figures[f"world_{world}_scans"] == 400 and figures[f"world_{world}_ekf_icp_corrections_applied"] > 300
+
     # the real log (in the repository: data/intel/): its first 2,000 scans with each localizer
     assert figures["replay_intel_scans"] == REPLAY_QUICK_SCANS
     assert figures["replay_intel_scans_in_log"] == 13631 and figures["replay_intel_beams"] == 180

@@ -17,12 +17,19 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv
+from scipy.linalg.lapack import dsyevd as _dsyevd
 from scipy.stats import chi2
 
 from duckiesim import se2
 from duckiesim.localization.settings import MotionNoise  # noqa: F401  (the motion model's noise)
 
 YAW = 2
+
+
+def _floats(values) -> list:
+    """A pose or small vector as Python floats (ndarray.tolist is the quick way)."""
+    return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
 
 
 # --- motion model ---------------------------------------------------------------------------------
@@ -85,15 +92,29 @@ def odometry_delta(odom_T_prev, odom_T_curr) -> np.ndarray:
     A backward step is a negative trans with |rot1| <= pi/2, not a half-turn, so reversing does not
     look like a large rotation to the noise model.
     """
-    prev_T_curr = se2.between(odom_T_prev, odom_T_curr)
-    dx, dy, dyaw = prev_T_curr
+    dx, dy, dyaw = between(odom_T_prev, odom_T_curr)
     trans = math.hypot(dx, dy)
     if dx < 0.0:
         trans = -trans
         rot1 = math.atan2(-dy, -dx)
     else:
         rot1 = math.atan2(dy, dx)
-    return np.array([rot1, trans, se2.wrap_angle(dyaw - rot1)])
+    return np.array([rot1, trans, _wrap(dyaw - rot1)])
+
+
+def _wrap(angle: float) -> float:
+    """se2.wrap_angle of one float."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def between(a_T_b, a_T_c) -> tuple[float, float, float]:
+    """se2.between of two poses, in floats (the per-scan path calls it twice a scan)."""
+    ax, ay, ayaw = _floats(a_T_b)
+    cx, cy, cyaw = _floats(a_T_c)
+    c, s = math.cos(ayaw), math.sin(ayaw)
+    dx, dy = cx - ax, cy - ay
+    # compose(inverse(a_T_b), a_T_c), with inverse's yaw wrapped first as se2 does
+    return c * dx + s * dy, -s * dx + c * dy, _wrap(_wrap(-ayaw) + cyaw)
 
 
 # --- prediction ----------------------------------------------------------------------------------
@@ -133,9 +154,51 @@ def predict_from_odometry(
         raise ValueError(f"dt must be >= 0, got {dt}")
     delta = odometry_delta(odom_T_prev, odom_T_curr)
     half_turn = 0.5 * (delta[0] + delta[2])
+    state, cov = np.asarray(state, dtype=float), np.asarray(cov, dtype=float)
+    if state.shape == (3,) and cov.shape == (3, 3):
+        return _predict_one(state, cov, delta, half_turn, noise, float(dt))
     variances = noise.motion_variances(half_turn, delta[1], half_turn)
     additive = noise.floor_covariance(dt) + noise.rotation_covariance(half_turn, half_turn, delta[1])
     return _propagate(state, cov, delta, variances, additive)
+
+
+def _predict_one(state, cov, delta, half_turn, noise: MotionNoise, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """predict_from_odometry for one filter, in floats: the same model as the batched path
+    (MotionNoise.motion_variances, rotation_covariance and floor_covariance of the midpoint split,
+    then _propagate), written out for the 3x3 case that runs once a scan (tests check they agree)."""
+    rot1, trans, rot2 = _floats(delta)
+    half2 = half_turn * half_turn
+    trans2 = trans * trans
+    var_rot = noise.alpha1 * half2 + noise.alpha2 * trans2  # rot1 and rot2 alike
+    var_trans = noise.alpha3 * trans2 + noise.alpha4 * (half2 + half2)
+    driven = abs(trans)
+    xy = noise.rotation_xy_var_per_rad2 * (half2 + half2) + noise.xy_var_per_m * driven \
+        + dt * noise.floor_position_var_per_s
+    yaw_noise = noise.yaw_var_per_m * driven + noise.yaw_var_per_rad * (abs(half_turn) + abs(half_turn)) \
+        + dt * noise.floor_yaw_var_per_s
+    x, y, yaw = _floats(state)
+    heading = yaw + rot1
+    c, s = math.cos(heading), math.sin(heading)
+    a, b = -trans * s, trans * c  # F = I + [[0, 0, a], [0, 0, b], [0, 0, 0]]
+    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = cov.tolist()
+    # F P F^T
+    f0 = (p00 + a * p20, p01 + a * p21, p02 + a * p22)
+    f1 = (p10 + b * p20, p11 + b * p21, p12 + b * p22)
+    m00, m01, m02 = f0[0] + a * f0[2], f0[1] + b * f0[2], f0[2]
+    m10, m11, m12 = f1[0] + a * f1[2], f1[1] + b * f1[2], f1[2]
+    m20, m21, m22 = p20 + a * p22, p21 + b * p22, p22
+    # + V diag(var_rot, var_trans, var_rot) V^T with V = [[a, c, 0], [b, s, 0], [1, 0, 1]], + the additive part
+    q00 = a * a * var_rot + c * c * var_trans + xy
+    q01 = a * b * var_rot + c * s * var_trans
+    q02 = a * var_rot
+    q11 = b * b * var_rot + s * s * var_trans + xy
+    q12 = b * var_rot
+    q22 = var_rot + var_rot + yaw_noise
+    n01 = 0.5 * ((m01 + q01) + (m10 + q01))
+    n02 = 0.5 * ((m02 + q02) + (m20 + q02))
+    n12 = 0.5 * ((m12 + q12) + (m21 + q12))
+    new_cov = np.array([[m00 + q00, n01, n02], [n01, m11 + q11, n12], [n02, n12, m22 + q22]])
+    return np.array([x + trans * c, y + trans * s, _wrap(yaw + rot1 + rot2)]), new_cov
 
 
 @dataclass(frozen=True)
@@ -190,6 +253,7 @@ def update_pose(
     information=None,
     gate_probability: float | None = 0.999,
     gate_threshold: float | None = None,
+    information_rank: int | None = None,
 ) -> PoseUpdate:
     """Correct with an absolute pose measurement z = [x, y, yaw] in `map` (H = I).
 
@@ -200,11 +264,19 @@ def update_pose(
     """
     if (R is None) == (information is None):
         raise ValueError("give exactly one of R or information")
+    # information_rank: the caller's np.linalg.matrix_rank(information, hermitian=True), when it
+    # has the eigenvalues already (see rank_of_eigenvalues); else it is computed here
     if gate_probability is not None and not 0.0 < gate_probability < 1.0:
         raise ValueError(f"gate_probability must be in (0, 1), got {gate_probability}")
     state = np.asarray(state, dtype=float)
     cov = np.asarray(cov, dtype=float)
     z = np.asarray(z, dtype=float)
+    if information is not None and state.shape == (3,) and cov.shape == (3, 3) and z.shape == (3,):
+        info = np.asarray(information, dtype=float)
+        if info.shape == (3, 3):
+            if not math.isfinite(float(np.abs(info).sum())):  # any inf or NaN makes the sum so
+                raise ValueError("information must be finite")
+            return _update_one(state, cov, z, info, gate_probability, gate_threshold, information_rank)
     eye = np.eye(3)
 
     # Innovation, with the yaw difference taken the short way round.
@@ -259,3 +331,64 @@ def update_pose(
             float(threshold), int(dof),
         )
     return PoseUpdate(posterior_state, posterior_cov, innovation, mahalanobis_sq, accepted, threshold, dof)
+
+
+_EYE3 = np.eye(3)
+
+
+_EPS = float(np.finfo(float).eps)
+
+
+def rank_of_eigenvalues(values) -> int:
+    """np.linalg.matrix_rank(A, hermitian=True) of a symmetric 3x3 A from its eigenvalues (the same
+    tolerance: 3 eps times the largest magnitude)."""
+    magnitudes = [abs(float(value)) for value in values]
+    tolerance = max(magnitudes) * 3 * _EPS
+    return sum(1 for magnitude in magnitudes if magnitude > tolerance)
+
+
+def _information_rank(info: np.ndarray) -> int:
+    values, _, status = _dsyevd(info, compute_v=0, lower=1)
+    return rank_of_eigenvalues(values) if status == 0 else int(np.linalg.matrix_rank(info, hermitian=True))
+
+
+def gated_mean_update(state, cov, z, information, *, gate_probability: float | None = 0.999,
+                      information_rank: int | None = None) -> PoseUpdate:
+    """update_pose in information form for one filter, without the posterior covariance (``cov`` of
+    the result is None): for a caller that replaces it anyway (ekf_icp's floor, which lifts a fully
+    measured posterior to the measurement's own covariance). The gate and the mean are update_pose's."""
+    return _update_one(np.asarray(state, dtype=float), np.asarray(cov, dtype=float), np.asarray(z, dtype=float),
+                       np.asarray(information, dtype=float), gate_probability, None, information_rank,
+                       with_covariance=False)
+
+
+def _update_one(state, cov, z, info, gate_probability, gate_threshold, dof=None, with_covariance=True) -> PoseUpdate:
+    """update_pose in information form for one filter: the same steps as the batched path, with
+    LAPACK called directly (numpy's per-call checks cost more than a 3x3 solve)."""
+    innovation = z - state
+    innovation[YAW] = _wrap(float(z[YAW]) - float(state[YAW]))
+    A = _EYE3 + info @ cov
+    # posterior M = P (I + L P)^-1 = (A^-T P)^T
+    _, _, solved, status = _dgesv(A.T, cov)
+    posterior = solved.T if status == 0 else np.swapaxes(np.linalg.solve(A.T, cov), -1, -2)
+    gain = posterior @ info
+    I_K = _EYE3 - gain
+    mahalanobis_sq = float(innovation @ (info @ (I_K @ innovation)))
+    if dof is None:
+        dof = _information_rank(info)
+    posterior_cov = None
+    if with_covariance:
+        joseph = I_K @ cov @ I_K.T + gain @ posterior.T  # + the measurement term M L M'
+        posterior_cov = 0.5 * (joseph + joseph.T)
+    posterior_state = state + gain @ innovation
+    posterior_state[YAW] = _wrap(float(posterior_state[YAW]))
+    if gate_threshold is not None:
+        threshold = float(gate_threshold)
+    elif gate_probability is None:
+        threshold = math.inf
+    else:
+        threshold = _chi2_bound(gate_probability, dof)
+    accepted = mahalanobis_sq <= threshold
+    if not accepted:
+        posterior_state, posterior_cov = state.copy(), cov.copy() if with_covariance else None
+    return PoseUpdate(posterior_state, posterior_cov, innovation, mahalanobis_sq, bool(accepted), threshold, dof)

@@ -26,10 +26,12 @@ failed or were gated out.
 
 from __future__ import annotations
 
+import math
 import re
 from collections import Counter
 
 import numpy as np
+from scipy.linalg.lapack import dsyevd as _dsyevd
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
@@ -39,6 +41,11 @@ from duckiesim.localization.registration import get_registration
 from duckiesim.localization.settings import LocalizerConfig
 from duckiesim.maps import beams_through_walls, grid_to_points
 from duckiesim.scan import scan_to_points
+
+
+def _floats(values) -> list:
+    """A pose or small vector as Python floats (ndarray.tolist is the quick way)."""
+    return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
 
 
 class _ScanToMapEkf(Localizer):
@@ -52,11 +59,13 @@ class _ScanToMapEkf(Localizer):
         self.sensor = context.sensor
         self.base_T_laser = context.sensor.base_T_laser
         self.angles = context.sensor.angles
+        self._beam_directions = np.vstack([np.cos(self.angles), np.sin(self.angles)])  # (2, beams)
+        self._laser_T_base = se2.inverse(self.base_T_laser)
         localization_map = context.map
         self.grid = localization_map.grid
         # a grid built from laser scans has its surfaces about one range stddev (of the laser that
         # built it) toward free space
-        self.map_points = grid_to_points(self.grid, surface_offset_m=localization_map.built_by_laser_stddev_m or 0.0)
+        self.map_points = grid_to_points(self.grid, surface_offset_m=localization_map.surface_pull_back_m)
         self.registration = get_registration(
             config.registration.resolved(context.sensor.noise_stddev, self.grid.resolution,
                                          localization_map.surface_stddev_m),
@@ -92,7 +101,7 @@ class _ScanToMapEkf(Localizer):
         self._step_dt = dt
         motion = self._predict(measurement, dt)
         rejected_before = self.rejected
-        self._travel_m += float(np.hypot(motion[0], motion[1]))
+        self._travel_m += math.hypot(motion[0], motion[1])
         self._turn_rad += abs(float(motion[2]))
         accepted, result = self._correct_or_relocalize(measurement.ranges, motion)
         self._last_inlier_share = 0.0 if result is None else float(result.inlier_share)
@@ -155,24 +164,35 @@ class _ScanToMapEkf(Localizer):
 
     def _checked_dt(self, dt: float) -> float:
         """Real logs have repeated and backward stamps: no time passes there (counted)."""
-        if not (np.isfinite(dt) and dt > 0.0):
+        if not (math.isfinite(dt) and dt > 0.0):
             self.non_positive_dt_steps += 1
             return 0.0
         return float(dt)
 
     def _odometry_motion(self, odom_T_base: np.ndarray) -> np.ndarray:
-        return se2.between(self._last_odom, odom_T_base)
+        return np.array(ekf.between(self._last_odom, odom_T_base))  # se2.between, in floats
 
     def _laser_jacobian(self, map_T_base: np.ndarray) -> np.ndarray:
         """d(map_T_laser) / d(map_T_base) for a fixed extrinsic."""
         lx, ly, _ = self.base_T_laser
-        c, s = np.cos(map_T_base[2]), np.sin(map_T_base[2])
+        c, s = math.cos(map_T_base[2]), math.sin(map_T_base[2])
         return np.array([[1.0, 0.0, -s * lx - c * ly], [0.0, 1.0, c * lx - s * ly], [0.0, 0.0, 1.0]])
+
+    def _scan_points(self, ranges: np.ndarray) -> np.ndarray:
+        """scan.scan_to_points with the beams' directions computed once; (M, 2), stored as (2, M)
+        (a transposed view), the layout registration works in."""
+        ranges = np.asarray(ranges, dtype=float)
+        if ranges.shape != self.angles.shape:
+            return scan_to_points(ranges, self.angles)
+        valid = np.isfinite(ranges)
+        if np.count_nonzero(valid) == len(valid):
+            return (self._beam_directions * ranges).T
+        return (self._beam_directions[:, valid] * ranges[valid]).T
 
     def correct(self, ranges: np.ndarray):
         """Register the scan and update; returns (accepted, registration result)."""
-        points_laser = scan_to_points(ranges, self.angles)
-        guess = se2.compose(self.state, self.base_T_laser)
+        points_laser = self._scan_points(ranges)
+        guess = _compose(self.state, self.base_T_laser)
         jacobian = self._laser_jacobian(self.state)
         result = self.registration.register(points_laser, guess, jacobian @ self.cov @ jacobian.T)
         if not result.success:
@@ -181,7 +201,7 @@ class _ScanToMapEkf(Localizer):
         if self._sees_through_walls(ranges, result):
             self.skipped["beams through mapped walls"] += 1
             return False, result
-        measured_map_T_base = se2.compose(result.map_T_laser, se2.inverse(self.base_T_laser))
+        measured_map_T_base = _compose(result.map_T_laser, self._laser_T_base)
         if not self._fuse(measured_map_T_base, result, jacobian):
             if not self._reanchor(measured_map_T_base, result, jacobian):
                 self.rejected += 1
@@ -256,6 +276,9 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         self.ambiguous_relocalizations = 0
         self.relocalizations = 0
         self._relocalized = False
+        self._symmetric = 0  # candidates now, when the map is symmetric about the robot
+        self.symmetric_max = 0
+        self.symmetric_poses: list[np.ndarray] = []
         super().__init__(context)
 
     @property
@@ -269,6 +292,7 @@ class EkfIcpLocalizer(_ScanToMapEkf):
     def reset(self, initial_map_T_base: np.ndarray | None) -> None:
         super().reset(initial_map_T_base)
         self._relocalized = False
+        self._symmetric = 0
         if self._relocalizer is not None:
             self._relocalizer.reset()
 
@@ -286,11 +310,24 @@ class EkfIcpLocalizer(_ScanToMapEkf):
     def _fuse(self, measured_map_T_base, result, jacobian) -> bool:
         # the laser pose is a function of the base pose: information maps as J^T I J
         information = jacobian.T @ result.information @ jacobian
+        directions = _directions(information)
+        values, vectors, measured = directions
+        rank = ekf.rank_of_eigenvalues(values)
+        if np.count_nonzero(measured) == 3:
+            # Every direction measured: the posterior (P^-1 + L)^-1 is below one scan's covariance
+            # L^-1 in every direction, so _floor_covariance lifts it to exactly L^-1 (to rounding);
+            # only the gate and the mean are needed
+            update = ekf.gated_mean_update(self.state, self.cov, measured_map_T_base, information,
+                                           gate_probability=self.config.gate_probability, information_rank=rank)
+            if not update.accepted:
+                return False
+            floor = (vectors / values) @ vectors.T
+            self.state, self.cov = update.state, 0.5 * (floor + floor.T)
+            return True
         update = ekf.update_pose(self.state, self.cov, measured_map_T_base, information=information,
-                                 gate_probability=self.config.gate_probability)
+                                 gate_probability=self.config.gate_probability, information_rank=rank)
         if not update.accepted:
             return False
-        directions = _directions(information)
         self.state, self.cov = _no_news_where_unmeasured(self.state, self.cov, update.state,
                                                          _floor_covariance(update.cov, directions), directions)
         return True
@@ -302,12 +339,29 @@ class EkfIcpLocalizer(_ScanToMapEkf):
                 self._relocalized = False  # confirmed by a regular correction
             return accepted, result
         accepted = self._relocalize(ranges, motion)
-        if not accepted:
+        candidates = self._relocalizer.candidates if self._relocalizer is not None and not accepted else []
+        self._symmetric = len(candidates) if len(candidates) >= 2 else 0
+        if self._symmetric:
+            self._show_symmetric(candidates)
+        elif not accepted:
             # keep dead-reckoning from the last pose (the prediction moved it) rather than show an
             # unconfirmed hypothesis: a "lost" estimate that jumps to another room misleads
             # whoever reads it, one that drifts with the odometry does not
             self.cov = self._no_knowledge()
         return accepted, None
+
+    def _show_symmetric(self, candidates) -> None:
+        """Several poses explain every scan equally well (a symmetric room): show the best, with a
+        covariance spanning them all (their spread about it, plus its own), and say "uncertain"."""
+        best = candidates[0].map_T_base
+        offsets = np.array([se2.between(best, c.map_T_base) for c in candidates])
+        spread = offsets.T @ offsets / len(candidates)
+        spread += np.diag(np.diag(spread))  # a half turn is +pi or -pi: no single direction holds it
+        jacobian_inverse = np.linalg.inv(self._laser_jacobian(best))
+        own = jacobian_inverse @ candidates[0].covariance_laser @ jacobian_inverse.T
+        self.state, self.cov = best.copy(), 0.5 * (spread + spread.T + own + own.T)
+        self.symmetric_max = max(self.symmetric_max, len(candidates))
+        self.symmetric_poses = [c.map_T_base.copy() for c in candidates]
 
     def _after_step(self, ranges, motion) -> None:
         if self._consecutive_failures == 0:
@@ -387,6 +441,8 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         return True
 
     def health(self) -> str:
+        if self.lost and self._symmetric:
+            return "uncertain"  # several poses fit, equally: not lost, and not one pose either
         health = super().health()
         return "uncertain" if health == "tracking" and self._relocalized else health
 
@@ -394,6 +450,8 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         return {**super().counters(), "relocalizations": self.relocalizations, "reanchors": self.reanchors,
                 "soft_updates": self.soft_updates,
                 "relocalizations_declined_as_ambiguous": self.ambiguous_relocalizations,
+                "symmetric_candidates_max": self.symmetric_max,
+                "symmetric_candidates_last": [[round(float(v), 3) for v in pose] for pose in self.symmetric_poses],
                 "global_searches": 0 if self._relocalizer is None else self._relocalizer.searches}
 
     def _recovery(self):
@@ -414,7 +472,7 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         min_checks = 1
         if only_if_elsewhere:  # replacing a tracked pose takes time and repeated evidence
             min_checks = recovery.elsewhere_min_checks if self._failing_s >= recovery.elsewhere_after_s else 10**9
-        found = relocalizer.step(scan_to_points(ranges, self.angles), motion, search_allowed, min_checks)
+        found = relocalizer.step(self._scan_points(ranges), motion, search_allowed, min_checks)
         if relocalizer.searches != searches:
             self._since_search = 0.0
         if found is None:
@@ -437,15 +495,29 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         return True
 
 
+def _compose(a_T_b, b_T_c) -> np.ndarray:
+    """se2.compose in floats (twice a scan)."""
+    ax, ay, ayaw = _floats(a_T_b)
+    bx, by, byaw = _floats(b_T_c)
+    c, s = math.cos(ayaw), math.sin(ayaw)
+    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, (ayaw + byaw + math.pi) % (2.0 * math.pi) - math.pi])
+
+
 def _map_extent(map_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(centre pose, half extents) of the map's points."""
     low, high = map_points.min(axis=0), map_points.max(axis=0)
     return np.array([*(0.5 * (low + high)), 0.0]), 0.5 * (high - low)
 
 
+def _eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """np.linalg.eigh of a symmetric 3x3 (the same LAPACK routine, without numpy's per-call checks)."""
+    values, vectors, status = _dsyevd(matrix, compute_v=1, lower=1)
+    return (values, vectors) if status == 0 else np.linalg.eigh(matrix)
+
+
 def _directions(information: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eigen-decomposition of a measurement's information and which directions it measures."""
-    values, vectors = np.linalg.eigh(information)
+    values, vectors = _eigh(information)
     return values, vectors, values > 1e-9 * max(values[-1], 1e-300)
 
 
@@ -458,9 +530,9 @@ def _no_news_where_unmeasured(prior_state, prior_cov, state, cov, directions):
     40 updates a second would add those slivers up into a confident, wrong position along the axis.
     """
     _, vectors, measured = directions
-    unmeasured = vectors[:, ~measured]
-    if unmeasured.shape[1] == 0:
+    if np.count_nonzero(measured) == 3:
         return state, cov
+    unmeasured = vectors[:, ~measured]
     change = state - prior_state
     change[2] = se2.wrap_angle(change[2])
     change = change - unmeasured @ (unmeasured.T @ change)
@@ -487,7 +559,7 @@ def _floor_covariance(cov: np.ndarray, directions) -> np.ndarray:
     basis = vectors[:, measured]
     measurement_cov = np.diag(1.0 / values[measured])  # in the measured basis
     deficit = measurement_cov - basis.T @ cov @ basis
-    deficit_values, deficit_vectors = np.linalg.eigh(0.5 * (deficit + deficit.T))
+    deficit_values, deficit_vectors = _eigh(0.5 * (deficit + deficit.T))
     positive = np.clip(deficit_values, 0.0, None)
     raised = basis @ (deficit_vectors * positive) @ deficit_vectors.T @ basis.T
     result = cov + raised

@@ -62,9 +62,11 @@ class Relocalizer:
         self.config = config
         self.hypotheses: list[_Hypothesis] = []
         self.searches = 0
+        self.candidates: list[_Hypothesis] = []  # equally good, confirmed hypotheses (a symmetric map)
 
     def reset(self) -> None:
         self.hypotheses = []
+        self.candidates = []
 
     def seed(self, map_T_base: np.ndarray, evidence: float) -> None:
         """Start from a pose already believed (the dead-reckoned pose of a filter that just lost
@@ -121,7 +123,10 @@ class Relocalizer:
         alone = len(ranked) == 1 and best.failures == 0
         leading = len(ranked) > 1 and best.evidence - ranked[1].evidence >= config.evidence_margin
         if not (alone or leading):
+            self.candidates = [h for h in ranked if h.failures == 0 and h.checks >= config.symmetric_min_checks
+                               and best.evidence - h.evidence < config.evidence_margin]
             return None
+        self.candidates = []
         candidates = len(ranked)
         self.reset()
         return Relocalization(best.map_T_base, se2.compose(best.map_T_base, self.base_T_laser),

@@ -9,10 +9,14 @@ Stages, each only as strong as needed:
 1. kiss-icp point-to-point alignment against a coarse (~1 m voxel) static map, only when the
    predicted uncertainty is large (or unknown), and optionally against a fine (~0.1 m voxel) one
    (off by default: the next stage converges from the coarse result on its own);
-2. a few vectorized point-to-line Gauss-Newton steps: one nearest-neighbour query a step against
-   the map's local surface, fitted once per map (PCA frame + least-squares parabola through the
-   nearest map points at every map point: a surface point, its normal, and how it depends on the
-   samples' errors);
+2. a few vectorized point-to-line Gauss-Newton steps against the map's local surface, fitted once
+   per map (PCA frame + least-squares parabola through the nearest map points at every map point:
+   a surface point, its normal, and how it depends on the samples' errors). Each point's nearest
+   surface point comes from a table precomputed per map (surface_lookup.py: one array lookup, no
+   k-d tree query per point and step), and everything a correspondence needs (normal, line,
+   variances) from one gather of a per-map-point table; after a short step (a tracked scan's
+   first, ~1 mm) the next re-gates and re-weights the same correspondences, and stops at once when
+   the same points pass the gates (the last step solved that problem);
 3. a closed-form covariance of the linearized estimate, H^-1 M H^-1, where H = sum J^T J / sigma^2
    and M holds each beam's range noise plus the map's surface error, propagated through the
    surface fit and shared by every beam that lands on the same map samples (in the spirit of
@@ -30,17 +34,31 @@ per-scan call and never raises on bad data: it returns a failed result with a re
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
+from scipy.linalg.lapack import dsyevd as _dsyevd
 from scipy.spatial import cKDTree
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
+from duckiesim.localization.surface_lookup import MAX_TABLE_CELLS, SurfaceLookup, table_cells
 
 FINE_STAGE_MODES = ("always", "after-coarse", "never")
+SURFACE_LOOKUP_MODES = ("table", "kd-tree")
+# the lookup table's cell is the map's resolution up to this: on a world made from a 0.05 m map,
+# 0.05 m cells moved the correspondences enough to change what the gate accepted (0.025 m cells
+# gave the tree's figures)
+MAX_DEFAULT_LOOKUP_CELL_M = 0.025
+MIN_DEFAULT_LOOKUP_CELL_M = 0.01  # finer maps: a finer table costs build time and memory, not accuracy
+
+
+def _floats(values) -> list:
+    """A pose or small vector as Python floats (ndarray.tolist is the quick way)."""
+    return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
 
 
 _INT_LIMITS = {"kiss_max_iterations": 10_000, "refine_max_iterations": 10_000, "normal_neighbors": 1000}
@@ -76,6 +94,11 @@ class RegistrationConfig:
     refine_convergence_m: float = 1e-6  # ... or |dxy| + yaw_lever * |dyaw| is below this
     refine_initial_gate_m: float = 0.3  # correspondence gate of the first step; halves each step
     refine_early_stride: int = 3  # steps before the last ones use every this many beams
+    # a step shorter than this (m; yaw as arc length at yaw_lever_m) keeps the last step's
+    # correspondences and Jacobian: the next step only re-gates and re-weights the points with
+    # their residuals moved by the step (exact for the fixed correspondences, to first order in
+    # yaw). A tracked scan's first step is ~1 mm, a fraction of the lookup cell; 0: always search again
+    refine_relinearize_m: float = 0.01
     normal_neighbors: int = 10  # map points in the PCA that fits each map point's line
     normal_radius_m: float = 0.15  # ... and no farther than this
     max_line_flatness: float = 0.2  # sqrt(lambda_min / lambda_max) of that PCA; above: no line
@@ -83,6 +106,11 @@ class RegistrationConfig:
     max_surface_misfit_m: float = 0.0005  # rms scatter about that fit allowed beyond ...
     max_surface_misfit_sigmas: float = 2.0  # ... this many map surface stddevs
     min_incidence_cos: float = 0.1  # drop beams that graze a surface more than this
+    # how a scan point finds its nearest map surface point: "table" looks it up in a grid
+    # precomputed once per map (surface_lookup.py; maps too big for one fall back to the tree),
+    # "kd-tree" queries a k-d tree for every point at every step (what the table replaces)
+    surface_lookup: str = "table"
+    surface_lookup_cell_m: float | None = None  # the table's cell; None: the map's resolution within [0.01, 0.025] m
 
     # --- noise model ---
     range_noise_stddev_m: float | None = None  # the laser's range noise (1 sigma); None: the sensor's
@@ -128,10 +156,17 @@ class RegistrationConfig:
             elif field.name == "fine_stage":
                 if value not in FINE_STAGE_MODES:
                     raise ConfigError(f"registration.fine_stage: {value!r} is not one of {FINE_STAGE_MODES}")
+            elif field.name == "surface_lookup":
+                if value not in SURFACE_LOOKUP_MODES:
+                    raise ConfigError(f"registration.surface_lookup: {value!r} is not one of {SURFACE_LOOKUP_MODES}")
+            elif field.name == "surface_lookup_cell_m":
+                if value is not None and not (np.isfinite(value) and 0.001 <= value <= 1.0):
+                    raise ConfigError(f"registration.surface_lookup_cell_m: {value!r} must be in [0.001, 1] m or None")
             elif field.name in ("map_surface_stddev_m", "range_noise_stddev_m", "map_resolution_m"):
                 if value is not None and not (np.isfinite(value) and value >= 0):
                     raise ConfigError(f"registration.{field.name}: {value!r} must be >= 0 or None")
-            elif field.name in ("map_error_correlation_m", "min_relative_information", "refine_convergence_sigmas"):
+            elif field.name in ("map_error_correlation_m", "min_relative_information", "refine_convergence_sigmas",
+                                "refine_relinearize_m"):
                 if not (np.isfinite(value) and value >= 0):
                     raise ConfigError(f"registration.{field.name}: {value!r} must be >= 0")
             elif field.name in ("min_inlier_share", "min_incidence_cos"):
@@ -181,30 +216,50 @@ class RegistrationResult:
     used_fine: bool = False
 
 
-@dataclass(frozen=True, eq=False)
 class _Linearization:
-    """The point-to-line problem linearized at the refined pose (yaw scaled by the lever)."""
+    """The point-to-line problem linearized at the refined pose (yaw scaled by the lever).
 
-    map_T_laser: np.ndarray
-    iterations: int
-    use: np.ndarray  # (n,) correspondences used in the estimate
-    inlier: np.ndarray  # (n,) within the gates
-    residual: np.ndarray  # (n,) point-to-line residuals at the final pose
-    jacobian_used: np.ndarray  # (used, 3) rows J_i
-    weighted_jacobian: np.ndarray  # (used, 3) rows J_i / sigma_i^2
-    gradient: np.ndarray  # (3,) J^T W r
-    range_variance: np.ndarray  # (used,) range noise variance projected on each normal
-    map_index: np.ndarray  # (used,) matched map point of each row
-    information: np.ndarray  # J^T W J (yaw scaled by the lever)
-    eigenvalues: np.ndarray  # of that information
-    eigenvectors: np.ndarray
-    constrained: np.ndarray  # (3,) bool, per eigenvector
-    inverse: np.ndarray  # pseudo-inverse of the information on the constrained directions
+    Every per-point array keeps all n points (no compaction per step): a point that is not used
+    has zero weight, so it adds nothing to the sums, and an unmatched one points at the sentinel
+    map row (zero normal)."""
+
+    __slots__ = ("map_T_laser", "iterations", "use", "inlier", "residual", "jacobian", "weighted_jacobian",
+                 "gradient", "range_variance", "map_index", "normal", "information", "eigenvalues", "eigenvectors",
+                 "constrained", "num_constrained", "inverse", "gate", "matched", "is_line", "sigma2", "steep", "rows")
+
+    def __init__(self, use, inlier, residual, jacobian, weighted_jacobian, gradient, range_variance, map_index,
+                 normal, information, eigenvalues, eigenvectors, constrained, num_constrained, inverse):
+        self.map_T_laser = None  # (3,) the pose the refinement ended at
+        self.iterations = 0  # Gauss-Newton steps
+        self.use = use  # (n,) correspondences used in the estimate
+        self.inlier = inlier  # (n,) within the gates
+        self.residual = residual  # (n,) point-to-line residuals (at the final pose once refined)
+        self.jacobian = jacobian  # (3, n) J_i^T = d residual / d (x, y, yaw * lever)
+        self.weighted_jacobian = weighted_jacobian  # (3, n) J_i / sigma_i^2, zero where not used
+        self.gradient = gradient  # (3,) J^T W r
+        self.range_variance = range_variance  # (n,) range noise variance projected on each normal
+        self.map_index = map_index  # (n,) matched surface point (the sentinel where none)
+        self.normal = normal  # (2, n) its normal
+        self.information = information  # J^T W J (yaw scaled by the lever)
+        self.eigenvalues, self.eigenvectors = eigenvalues, eigenvectors  # of that information
+        self.constrained = constrained  # (3,) bool, per eigenvector
+        self.num_constrained = num_constrained
+        self.inverse = inverse  # pseudo-inverse of the information on the constrained directions
+        # what a re-weighting step (ScanToMapRegistration._reweight) reuses: the distance gate and who
+        # passed it, line or not, each point's variance and incidence test, the gathered map rows
+        self.gate = self.matched = self.is_line = self.sigma2 = self.steep = self.rows = None
 
 
 def get_registration(config: RegistrationConfig, map_points_xy: np.ndarray) -> ScanToMapRegistration:
     """Build the scan-to-map registration for one map (the expensive per-map part runs here once)."""
     return ScanToMapRegistration(config, map_points_xy)
+
+
+# rows of the per-map-point table one gather brings per scan point (see ScanToMapRegistration):
+# the normal and the tangent (scaled by the normal angle's stddev) with a free row each for the
+# yaw column of their Jacobian, so that rows 0-5 are the two Jacobians (J and the tangent's)
+_NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_STDDEV = range(11)
+_TABLE_ROWS = 11
 
 
 class ScanToMapRegistration:
@@ -229,8 +284,6 @@ class ScanToMapRegistration:
         self._tree = cKDTree(surface.point, balanced_tree=False)
         self.map_normals, self.map_is_line = surface.normal, surface.is_line
         self._normal_variance = surface.normal_variance
-        # each map point's line as (nx, ny, n . q): residual = n . p - n . q
-        self._map_lines = np.column_stack([surface.normal, np.einsum("ij,ij->i", surface.normal, surface.point)])
         self._sigma_range2 = config.range_noise_stddev_m ** 2
         # variance of each surface point's offset: the map samples' errors through the fit (all
         # the same error when they share a correlation cell)
@@ -239,12 +292,24 @@ class ScanToMapRegistration:
         self._map_variance = config.map_surface_stddev ** 2 * leverage2 + 1e-12
         self._residual_gate2 = config.inlier_residual_sigmas ** 2
         self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
+        self._min_incidence_variance = self._sigma_range2 * config.min_incidence_cos ** 2
         self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
         self._num_groups = int(self._map_groups.max()) + 1
         # an independent sample error moves the sample along its own normal, so it reaches the
         # surface at map point m through n_m . n_sample (the normals' signs are arbitrary)
         self._signed_leverage = surface.leverage * np.einsum(
             "md,mkd->mk", surface.normal, surface.normal[surface.neighbours])
+        self._build_per_point_tables(surface, shared)
+        # the nearest surface point of a scan point: a precomputed table (no k-d tree query per point
+        # and step) reaching as far as the widest correspondence gate
+        reach = max(config.refine_initial_gate_m, config.inlier_gate_m)
+        self._lookup = None
+        if config.surface_lookup == "table":
+            cell = config.surface_lookup_cell_m or min(max(config.map_resolution_m, MIN_DEFAULT_LOOKUP_CELL_M),
+                                                        MAX_DEFAULT_LOOKUP_CELL_M)
+            if table_cells(surface.point, cell, reach) <= MAX_TABLE_CELLS:
+                self._lookup = SurfaceLookup(surface.point, surface.neighbours, cell, reach, tree=self._tree,
+                                             exact_reach_m=config.inlier_gate_m)
         self._coarse_map = _voxel_map(
             _voxel_down_sample(map_points, config.coarse_map_voxel_m), config.coarse_voxel_size_m, config
         )
@@ -255,6 +320,53 @@ class ScanToMapRegistration:
             convergence_criterion=config.kiss_convergence_criterion,
             max_num_threads=1,
         )
+        lever = config.yaw_lever_m
+        self._to_radians = np.outer([1.0, 1.0, 1.0 / lever], [1.0, 1.0, 1.0 / lever])  # yaw arc length -> rad
+
+    @property
+    def surface_lookup(self) -> str:
+        """How correspondences are found: "table" (precomputed) or "kd-tree" (a query per point)."""
+        return "table" if self._lookup is not None else "kd-tree"
+
+    def _build_per_point_tables(self, surface, shared: bool) -> None:
+        """What a correspondence needs of its map point, gathered in one take per step: normal,
+        tangent, fitted line, surface point, variances, with one sentinel row (index M, no point
+        within the gate: zero normal, infinitely far) for scan points without one."""
+        count = len(surface.point)
+        normal, point = surface.normal, surface.point
+        table = np.zeros((_TABLE_ROWS, count + 1))
+        table[_NX, :count], table[_NY, :count] = normal[:, 0], normal[:, 1]
+        normal_stddev = np.sqrt(np.maximum(self._normal_variance, 0.0))
+        table[_TX, :count], table[_TY, :count] = normal[:, 1] * normal_stddev, -normal[:, 0] * normal_stddev
+        table[_OFFSET, :count] = np.einsum("ij,ij->i", normal, point)  # residual = n . p - n . q
+        table[_QX, :count], table[_QY, :count] = point[:, 0], point[:, 1]
+        table[_QX, count] = table[_QY, count] = np.inf
+        table[_MAP_VARIANCE, :count], table[_MAP_VARIANCE, count] = self._map_variance, 1.0
+        table[_NORMAL_STDDEV, :count] = normal_stddev
+        self._table = table
+        self._is_line = np.append(surface.is_line, False)
+        # the map error's reach into each surface point, summed per error group: with shared
+        # errors each group's 2D shift reaches the surface point through its normal, with
+        # independent ones each sample moves along its own normal (the signed leverage)
+        groups = self._map_groups[surface.neighbours] if shared else surface.neighbours
+        leverage = surface.leverage if shared else self._signed_leverage
+        ids, weights = _sum_per_group(groups, leverage)
+        self._meat_parts = 2 if shared else 1
+        columns = 3 * self._meat_parts
+        # the group that takes most of each surface point's leverage, and the others (most points
+        # have one: all their samples lie in one correlation cell), one more row for the sentinel
+        order = np.argsort(-np.abs(weights), axis=1, kind="stable")
+        ids, weights = np.take_along_axis(ids, order, axis=1), np.take_along_axis(weights, order, axis=1)
+        pad = lambda array: np.concatenate([array, np.zeros((1, *array.shape[1:]), dtype=array.dtype)])  # noqa: E731
+        column = np.arange(columns)
+        # the bincount keys of each surface point's row: group * columns + column
+        self._meat_keys = pad(ids[:, 0, None] * columns + column)  # (M + 1, columns)
+        self._meat_weight = pad(weights[:, 0])
+        self._meat_extra = pad((weights[:, 1:] != 0).any(axis=1)) if ids.shape[1] > 1 else np.zeros(count + 1, bool)
+        self._meat_extra_keys = pad(ids[:, 1:, None] * columns + column)  # (M + 1, G - 1, columns)
+        self._meat_extra_weights = pad(weights[:, 1:])
+        self._meat_size = self._num_groups if shared else count
+        self._meat_columns = columns
 
     def register(self, points_laser: np.ndarray, map_T_laser_guess, guess_cov=None) -> RegistrationResult:
         """Register one scan (N, 2) in the laser frame, starting from map_T_laser_guess (3,)."""
@@ -265,14 +377,24 @@ class ScanToMapRegistration:
             points_laser = points_laser.reshape(0, 2)
         if points_laser.ndim != 2 or points_laser.shape[1] != 2:
             return self._failed(f"points must be (N, 2), got {points_laser.shape}", guess, 0)
-        if guess.shape != (3,) or not np.isfinite(guess).all():
+        if guess.shape != (3,) or not all(map(math.isfinite, guess.tolist())):
             return self._failed(f"the guess must be 3 finite numbers, got {guess}", guess, len(points_laser))
         # 1. keep only valid points (finite, and not at the laser itself)
-        valid = np.isfinite(points_laser).all(axis=1)
-        valid[valid] = np.hypot(points_laser[valid, 0], points_laser[valid, 1]) > 1e-6
-        if valid.sum() < config.min_points:
-            return self._failed(f"only {int(valid.sum())} valid points (< {config.min_points})", guess, len(valid))
-        points = points_laser[valid]
+        laser = points_laser.T  # (2, N): a copy only if the points are not stored that way already
+        if not laser.flags.c_contiguous:
+            laser = np.ascontiguousarray(laser)
+        x, y = laser
+        range2 = x * x  # (non-finite points give inf or NaN here, which the test below drops)
+        range2 += y * y
+        valid = range2 > 1e-12
+        valid &= np.isfinite(range2)  # (NaN compares False above; inf does not)
+        count = int(np.count_nonzero(valid))
+        if count < config.min_points:
+            return self._failed(f"only {count} valid points (< {config.min_points})", guess, len(valid))
+        all_valid = count == len(valid)
+        if not all_valid:
+            laser = np.ascontiguousarray(laser[:, valid])
+        points = laser.T  # (n, 2) valid points
         # 2. kiss-icp point-to-point alignment: coarse only when the guess is uncertain, then fine
         pose = guess
         used_coarse = self._needs_coarse(guess_cov)
@@ -284,25 +406,26 @@ class ScanToMapRegistration:
             pose = self._align(points, pose, self._fine_map, config.fine_scan_voxel_m,
                                config.fine_max_correspondence_m, config.fine_kernel_m2)
         # 3. point-to-line Gauss-Newton refinement against the map's local lines
-        beam_range = np.maximum(np.hypot(points[:, 0], points[:, 1]), 1e-9)
+        beam_range = np.sqrt(range2 if all_valid else range2[valid])
         if used_coarse or used_fine:
             gate, expected_error = config.refine_initial_gate_m, np.inf
         else:
             expected_error = self._expected_error(beam_range, guess_cov)
-            gate = float(np.clip(expected_error, config.inlier_gate_m, config.refine_initial_gate_m))
-        fit = self._refine(points, beam_range, pose, gate, expected_error)
+            gate = min(max(expected_error, config.inlier_gate_m), config.refine_initial_gate_m)
+        fit = self._refine(laser, self._sigma_range2 / (range2 if all_valid else range2[valid]), pose, gate,
+                           expected_error)
         # 4-5. judge it, and give the covariance and information of the geometry and noise
-        return self._judge(fit, guess, valid, used_coarse, used_fine)
+        return self._judge(fit, guess, valid, count, used_coarse, used_fine)
 
     # ------------------------------------------------------------------------------------------
     def _needs_coarse(self, guess_cov) -> bool:
         if guess_cov is None:
             return True
         cov = np.asarray(guess_cov, dtype=float)
-        if cov.shape != (3, 3) or not np.isfinite(cov).all():
+        if cov.shape != (3, 3) or not math.isfinite(float(cov.sum())):  # inf, NaN or inf - inf
             return True
-        position_std = np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]).max(), 0.0))
-        yaw_std = np.sqrt(max(cov[2, 2], 0.0))
+        position_std = math.sqrt(_largest_eigenvalue_2x2(cov))
+        yaw_std = math.sqrt(max(float(cov[2, 2]), 0.0))
         return bool(position_std > self.config.coarse_trigger_position_stddev_m
                     or yaw_std > self.config.coarse_trigger_yaw_stddev_rad)
 
@@ -310,8 +433,9 @@ class ScanToMapRegistration:
     def _expected_error(beam_range, guess_cov) -> float:
         """How far (3 sigma) a typical scan point may land from its true place, given the guess."""
         cov = np.asarray(guess_cov, dtype=float)
-        position_std = np.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]).max(), 0.0))
-        return float(3.0 * (position_std + np.sqrt(max(cov[2, 2], 0.0)) * np.mean(beam_range)))
+        position_std = math.sqrt(_largest_eigenvalue_2x2(cov))
+        mean_range = float(beam_range.sum()) / len(beam_range)
+        return float(3.0 * (position_std + math.sqrt(max(float(cov[2, 2]), 0.0)) * mean_range))
 
     def _align(self, points, map_T_laser, voxel_map, scan_voxel, max_distance, kernel) -> np.ndarray:
         points = _voxel_down_sample(points, scan_voxel)
@@ -321,13 +445,16 @@ class ScanToMapRegistration:
         aligned = se2.from_matrix(matrix)
         return aligned if np.isfinite(aligned).all() else np.array(map_T_laser, dtype=float)
 
-    def _refine(self, points_laser, beam_range, map_T_laser, gate, expected_error) -> _Linearization:
+    def _refine(self, laser, range_scale, map_T_laser, gate, expected_error) -> _Linearization:
         """Point-to-line Gauss-Newton from map_T_laser; the gate (m) halves each step down to the
         inlier gate; expected_error (m) is how far points may be off at the start. Returns the
         last step's linearization, which judging and covariance use."""
         config = self.config
-        pose = np.array(map_T_laser, dtype=float)
+        lever = config.yaw_lever_m
+        x, y, yaw = _floats(map_T_laser)
         last_step = expected_error
+        points = laser.shape[1]
+        fit, step = None, None
         for iteration in range(1, config.refine_max_iterations + 1):
             # while the gate shrinks towards the inlier gate, every few beams are enough; the
             # residual gate starts once the last step was within it: earlier, it would drop the
@@ -335,87 +462,173 @@ class ScanToMapRegistration:
             early = gate > config.inlier_gate_m and iteration < config.refine_max_iterations
             gate = max(gate, config.inlier_gate_m)
             final = not early and last_step < self._residual_gate_m
-            every = config.refine_early_stride if early and len(points_laser) >= 3 * config.min_points else 1
-            fit = self._linearize(points_laser[::every], beam_range[::every], pose, gate, final)
-            step = -fit.inverse @ fit.gradient
-            pose = np.array([pose[0] + step[0], pose[1] + step[1],
-                             se2.wrap_angle(pose[2] + step[2] / config.yaw_lever_m)])
-            last_step = np.hypot(step[0], step[1]) + abs(step[2])
-            if not fit.constrained.any():
+            every = config.refine_early_stride if early and points >= 3 * config.min_points else 1
+            if every > 1:
+                fit = self._linearize(laser[:, ::every], range_scale[::every], (x, y, yaw), gate, final)
+            elif fit is not None and fit.gate == gate and len(fit.residual) == points \
+                    and last_step < config.refine_relinearize_m:
+                fit = self._reweight(fit, step, final)  # a short step: same correspondences, re-gated
+                if fit is None:  # ... and the same points pass the gates: the last step solved it
+                    fit = previous
+                    fit.residual += step @ fit.jacobian
+                    fit.map_T_laser = np.array([x, y, yaw])
+                    fit.iterations = iteration
+                    return fit
+            else:
+                fit = self._linearize(laser, range_scale, (x, y, yaw), gate, final)
+            step = fit.inverse @ -fit.gradient
+            previous = fit
+            dx, dy, dyaw = step.tolist()
+            x, y, yaw = x + dx, y + dy, _wrap(yaw + dyaw / lever)
+            last_step = math.hypot(dx, dy) + abs(dyaw)
+            if not fit.num_constrained:
                 step[:] = 0.0
                 break
             # converged once the step is small against the estimate's own uncertainty, in every direction
-            step_sigmas = np.sqrt(max(step @ fit.information @ step, 0.0))
+            (a, b, c), (_, d, e), (_, _, f) = fit.information.tolist()
+            step_sigmas = math.sqrt(max(a * dx * dx + d * dy * dy + f * dyaw * dyaw
+                                        + 2.0 * (b * dx * dy + c * dx * dyaw + e * dy * dyaw), 0.0))
             if final and (step_sigmas < config.refine_convergence_sigmas or last_step < config.refine_convergence_m):
                 break
             gate *= 0.5
         if every > 1:  # stopped early: judge on all beams
-            fit = self._linearize(points_laser, beam_range, pose, gate, final)
+            fit = self._linearize(laser, range_scale, (x, y, yaw), gate, final)
         else:
-            fit.residual[fit.use] += fit.jacobian_used @ step  # linearized at the final pose
-        return dataclasses.replace(fit, map_T_laser=pose, iterations=iteration)
+            fit.residual += step @ fit.jacobian  # linearized at the final pose (unused rows do not count)
+        fit.map_T_laser = np.array([x, y, yaw])
+        fit.iterations = iteration
+        return fit
 
-    def _linearize(self, points_laser, beam_range, map_T_laser, gate, residual_gate) -> _Linearization:
-        """The point-to-line problem at map_T_laser: one nearest-neighbour query, all vectorized."""
+    def _nearest(self, points_map: np.ndarray, gate: float) -> np.ndarray:
+        """Index of each point's (2, n) nearest map surface point (the sentinel where none is near)."""
+        if self._lookup is not None:
+            return self._lookup.nearest(points_map)
+        _, index = self._tree.query(points_map.T, distance_upper_bound=gate)
+        return index  # the tree answers len(points) == the sentinel where none is within the gate
+
+    def _linearize(self, laser, range_scale, map_T_laser, gate, residual_gate) -> _Linearization:
+        """The point-to-line problem at map_T_laser: one nearest-surface lookup, all vectorized.
+        ``laser``: (2, n) points in the laser frame; ``range_scale``: (n,) range variance / range^2."""
         config = self.config
-        lever = config.yaw_lever_m
-        points_map = se2.transform_points(map_T_laser, points_laser)
-        distance, index = self._tree.query(points_map, distance_upper_bound=gate)
-        matched = distance <= gate
-        index = np.minimum(index, len(self.map_points) - 1)
+        x, y, yaw = map_T_laser
+        c, s = math.cos(yaw), math.sin(yaw)
+        offset = np.array([[c, -s], [s, c]]) @ laser  # (2, n): the points from the laser, map axes
+        points_map = offset + np.array([[x], [y]])
+        index = self._nearest(points_map, gate)
+        rows = self._table.take(index, axis=1)  # (rows, n): everything each correspondence needs
+        normal = rows[_NX:_NY + 1]
+        apart = points_map - rows[_QX:_QY + 1]
+        apart *= apart
+        matched = apart[0] + apart[1] <= gate * gate
         # each map point carries its fitted line: residual = n . p - n . q
-        nx, ny, line_offset = self._map_lines[index].T
-        offset_x, offset_y = points_map[:, 0] - map_T_laser[0], points_map[:, 1] - map_T_laser[1]
-        residual = nx * points_map[:, 0] + ny * points_map[:, 1] - line_offset
-        incidence = np.abs(nx * offset_x + ny * offset_y) / beam_range
-        range_variance = self._sigma_range2 * incidence * incidence
-        sigma2 = range_variance + self._map_variance[index]
-        is_line = self.map_is_line[index]
-        inlier = matched
-        if residual_gate:
-            inlier = matched & (~is_line | (residual * residual <= self._residual_gate2 * sigma2))
-        use = inlier & is_line & (incidence >= config.min_incidence_cos)
+        product = normal * points_map
+        residual = product[0] + product[1]
+        residual -= rows[_OFFSET]
+        product = normal * offset
+        along = product[0] + product[1]  # n . (p - laser) = range x incidence
+        range_variance = along * along
+        range_variance *= range_scale  # range noise projected on the normal
+        sigma2 = range_variance + rows[_MAP_VARIANCE]
+        is_line = self._is_line.take(index)
+        # incidence >= min_incidence_cos, as range variances: noise^2 incidence^2 >= noise^2 min^2
+        steep = range_variance >= self._min_incidence_variance
         # J = d residual / d (x, y, yaw * lever), and the same with the tangent in place of the normal
-        nx, ny, offset_x, offset_y = nx[use], ny[use], offset_x[use], offset_y[use]
-        jacobian = np.column_stack([nx, ny, (ny * offset_x - nx * offset_y) / lever])
-        tangent_jacobian = np.column_stack([ny, -nx, (-nx * offset_x - ny * offset_y) / lever])
-        weight = 1.0 / sigma2[use]
-        weighted = jacobian * weight[:, None]
-        information = weighted.T @ jacobian
-        # the information that tilting each normal by its own noise would fake
-        fake = (tangent_jacobian * (weight * self._normal_variance[index[use]])[:, None]).T @ tangent_jacobian
-        eigenvalues, eigenvectors, constrained = self._constrained_directions(information, fake)
-        basis = eigenvectors[:, constrained]
-        return _Linearization(
-            map_T_laser=map_T_laser, iterations=0, use=use, inlier=inlier, residual=residual,
-            jacobian_used=jacobian, weighted_jacobian=weighted, gradient=weighted.T @ residual[use],
-            range_variance=range_variance[use], map_index=index[use], information=information, eigenvalues=eigenvalues,
-            eigenvectors=eigenvectors, constrained=constrained,
-            inverse=(basis / eigenvalues[constrained]) @ basis.T)  # pseudo-inverse on the constrained part
+        product = normal[::-1] * offset
+        np.subtract(product[0], product[1], out=rows[_J_YAW])  # ny ox - nx oy
+        np.multiply(along, rows[_NORMAL_STDDEV], out=rows[_T_YAW])
+        np.negative(rows[_T_YAW], out=rows[_T_YAW])  # -(nx ox + ny oy), scaled as the tangent is
+        if config.yaw_lever_m != 1.0:
+            rows[_J_YAW] /= config.yaw_lever_m
+            rows[_T_YAW] /= config.yaw_lever_m
+        fit = self._weigh(rows, residual, range_variance, sigma2, matched, is_line, steep, index, residual_gate)
+        fit.gate = gate
+        return fit
+
+    def _reweight(self, fit: _Linearization, step: np.ndarray, residual_gate: bool) -> _Linearization | None:
+        """The next Gauss-Newton step after a short one: the last lookup's correspondences, Jacobian
+        and variances, the residuals moved by the step, the gates applied again. None when the same
+        points pass the gates as before: then this step's problem is the last one's, which that
+        step solved (its gradient at the moved pose is zero on the constrained directions)."""
+        residual = fit.residual + step @ fit.jacobian
+        # the points the residual gate drops now, against those it dropped last time (none if it was off)
+        dropped_before = fit.matched & ~fit.inlier
+        if residual_gate:
+            dropped = residual * residual > self._residual_gate2 * fit.sigma2
+            dropped &= fit.is_line
+            dropped &= fit.matched
+            if np.array_equal(dropped, dropped_before):
+                return None
+        elif not dropped_before.any():
+            return None
+        new = self._weigh(fit.rows, residual, fit.range_variance, fit.sigma2, fit.matched, fit.is_line, fit.steep,
+                          fit.map_index, residual_gate)
+        new.gate = fit.gate
+        return new
+
+    def _weigh(self, rows, residual, range_variance, sigma2, matched, is_line, steep, index,
+               residual_gate) -> _Linearization:
+        """Gates, weights, information and the directions it constrains, for residuals against the
+        gathered map rows."""
+        if residual_gate:
+            fits = residual * residual <= self._residual_gate2 * sigma2
+            inlier = matched & (fits | ~is_line)
+            use = inlier & is_line
+            use &= steep
+        else:
+            inlier = matched
+            use = matched & is_line
+            use &= steep
+        weight = use / sigma2
+        # J^T W J, and the information that tilting each normal by its own noise would fake (the
+        # tangent's Jacobian, scaled by that noise's stddev), as the two diagonal blocks of one product
+        both = rows[_NX:_T_YAW + 1]
+        weighted_both = both * weight
+        product = weighted_both @ both.T
+        jacobian, weighted = rows[_NX:_J_YAW + 1], weighted_both[:3]
+        information, fake = product[:3, :3], product[3:, 3:]
+        eigenvalues, eigenvectors, constrained, count = self._constrained_directions(information, fake)
+        if count == 3:
+            inverse = (eigenvectors / eigenvalues) @ eigenvectors.T
+        else:  # pseudo-inverse on the constrained part
+            basis = eigenvectors[:, constrained]
+            inverse = (basis / eigenvalues[constrained]) @ basis.T
+        fit = _Linearization(use, inlier, residual, jacobian, weighted, weighted @ residual, range_variance, index,
+                             rows[_NX:_NY + 1], information, eigenvalues, eigenvectors, constrained, count, inverse)
+        fit.matched, fit.is_line, fit.sigma2, fit.steep, fit.rows = matched, is_line, sigma2, steep, rows
+        return fit
 
     def _constrained_directions(self, information, fake_information):
         """Eigen-directions of the information, and which of them the scan really constrains."""
         config = self.config
-        eigenvalues, eigenvectors = np.linalg.eigh(information)
-        largest = max(eigenvalues[-1], 0.0)
-        fake = np.einsum("ij,ik,kj->j", eigenvectors, fake_information, eigenvectors)
-        constrained = ((eigenvalues > 1.0 / config.max_constrained_stddev_m ** 2)
-                       & (eigenvalues > config.min_relative_information * largest)
-                       & (eigenvalues > config.min_information_over_normal_noise * fake))
-        return eigenvalues, eigenvectors, constrained
+        eigenvalues, eigenvectors = _eigh3(information)
+        values = eigenvalues.tolist()
+        fake = ((fake_information @ eigenvectors) * eigenvectors).sum(axis=0).tolist()
+        floor = max(1.0 / config.max_constrained_stddev_m ** 2, config.min_relative_information * max(values[2], 0.0))
+        ratio = config.min_information_over_normal_noise
+        flags = [value > floor and value > ratio * noise for value, noise in zip(values, fake)]
+        return eigenvalues, eigenvectors, np.array(flags), sum(flags)
 
-    def _judge(self, fit: _Linearization, guess, valid, used_coarse, used_fine) -> RegistrationResult:
+    def _judge(self, fit: _Linearization, guess, valid, num_valid, used_coarse, used_fine) -> RegistrationResult:
         config = self.config
-        num = int(fit.use.sum())
-        inlier_mask = np.zeros(len(valid), dtype=bool)
-        inlier_mask[valid] = fit.inlier
-        inlier_share = int(fit.inlier.sum()) / max(int(valid.sum()), 1)
-        rms = float(np.sqrt(np.mean(fit.residual[fit.use] ** 2))) if num else float("inf")
-        weakest = float(max(fit.eigenvalues[0], 0.0))
-        condition = float(fit.eigenvalues[-1] / weakest) if weakest > 0 else float("inf")
+        num = int(np.count_nonzero(fit.use))
+        if num_valid == len(valid):
+            inlier_mask = fit.inlier
+        else:
+            inlier_mask = np.zeros(len(valid), dtype=bool)
+            inlier_mask[valid] = fit.inlier
+        inlier_share = int(np.count_nonzero(fit.inlier)) / max(num_valid, 1)
+        if num:
+            used_residual = fit.residual[fit.use]
+            rms = math.sqrt(float(used_residual @ used_residual) / num)
+        else:
+            rms = float("inf")
+        eigenvalues = fit.eigenvalues.tolist()
+        weakest = max(eigenvalues[0], 0.0)
+        condition = eigenvalues[-1] / weakest if weakest > 0 else float("inf")
+        constrained = fit.num_constrained
         common = dict(inlier_share=float(inlier_share), rms_residual_m=rms, num_correspondences=num,
                       iterations=fit.iterations, inlier_mask=inlier_mask, weakest_eigenvalue=weakest,
-                      condition_number=condition, num_unconstrained=int(3 - fit.constrained.sum()),
+                      condition_number=condition, num_unconstrained=3 - constrained,
                       used_coarse=used_coarse, used_fine=used_fine)
         if num < config.min_correspondences:
             reason = f"only {num} correspondences (< {config.min_correspondences})"
@@ -423,7 +636,7 @@ class ScanToMapRegistration:
             reason = f"inlier share {inlier_share:.2f} < {config.min_inlier_share:.2f}"
         elif rms > config.max_rms_residual_m:
             reason = f"RMS residual {rms:.3f} m > {config.max_rms_residual_m:.3f} m"
-        elif not fit.constrained.any():
+        elif not constrained:
             reason = "the scan constrains no direction"
         else:
             covariance, information, pose = self._covariance(fit, guess)
@@ -440,56 +653,65 @@ class ScanToMapRegistration:
         """
         config = self.config
         weighted = fit.weighted_jacobian
-        meat = (weighted * fit.range_variance[:, None]).T @ weighted
+        meat = (weighted * fit.range_variance) @ weighted.T
         if config.map_surface_stddev > 0:
             meat += config.map_surface_stddev ** 2 * self._map_error_meat(fit)
-        basis = fit.eigenvectors[:, fit.constrained]
-        weak = fit.eigenvectors[:, ~fit.constrained]
-        # on the constrained directions: covariance H^-1 M H^-1, information its inverse; along
-        # the others: zero information, huge variance
-        inverse = np.diag(1.0 / fit.eigenvalues[fit.constrained])
-        constrained_covariance = inverse @ (basis.T @ meat @ basis) @ inverse
-        information = basis @ np.linalg.inv(constrained_covariance) @ basis.T
-        covariance = basis @ constrained_covariance @ basis.T + config.unconstrained_variance * weak @ weak.T
-        # along unconstrained directions the estimate keeps the guess
-        lever = config.yaw_lever_m
         pose = fit.map_T_laser
-        delta = np.array([pose[0] - guess[0], pose[1] - guess[1], se2.wrap_angle(pose[2] - guess[2]) * lever])
-        delta -= weak @ (weak.T @ delta)
-        pose = np.array([guess[0] + delta[0], guess[1] + delta[1], se2.wrap_angle(guess[2] + delta[2] / lever)])
+        if fit.num_constrained == 3:
+            # on every direction: covariance H^-1 M H^-1, information its inverse (yaw back from arc
+            # length to radians, symmetric), in floats
+            return (*_radians_covariance_and_information(fit.inverse @ meat @ fit.inverse, config.yaw_lever_m),
+                    pose)
+        else:
+            basis = fit.eigenvectors[:, fit.constrained]
+            weak = fit.eigenvectors[:, ~fit.constrained]
+            # on the constrained directions: covariance H^-1 M H^-1, information its inverse; along
+            # the others: zero information, huge variance
+            inverse = np.diag(1.0 / fit.eigenvalues[fit.constrained])
+            constrained_covariance = inverse @ (basis.T @ meat @ basis) @ inverse
+            information = basis @ np.linalg.inv(constrained_covariance) @ basis.T
+            covariance = basis @ constrained_covariance @ basis.T + config.unconstrained_variance * weak @ weak.T
+            # along unconstrained directions the estimate keeps the guess
+            lever = config.yaw_lever_m
+            delta = np.array([pose[0] - guess[0], pose[1] - guess[1], se2.wrap_angle(pose[2] - guess[2]) * lever])
+            delta -= weak @ (weak.T @ delta)
+            pose = np.array([guess[0] + delta[0], guess[1] + delta[1], se2.wrap_angle(guess[2] + delta[2] / lever)])
         # yaw back from arc length to radians
-        scale = np.array([1.0, 1.0, 1.0 / lever])
-        covariance = covariance * np.outer(scale, scale)
-        information = information / np.outer(scale, scale)
+        covariance = covariance * self._to_radians
+        information = information / self._to_radians
         return 0.5 * (covariance + covariance.T), 0.5 * (information + information.T), pose
 
     def _map_error_meat(self, fit: _Linearization) -> np.ndarray:
         """sum over map errors e of (d g / d e)(d g / d e)^T per unit variance, g = sum_i w_i J_i r_i.
 
-        Each used row's surface point is a weighted sum (the leverage) of its map samples' errors.
-        Independent samples (no correlation cell): each moves along its own normal. Samples in one
-        correlation cell: all share one 2D shift d, which reaches row i through n_i . d.
+        Each used row's surface point is a weighted sum (the leverage) of its map samples' errors,
+        summed per error group once per map (``_sum_per_group``). Independent samples (no
+        correlation cell): each moves along its own normal. Samples in one correlation cell: all
+        share one 2D shift d, which reaches row i through n_i . d.
         """
-        weighted = fit.weighted_jacobian
-        group = self._map_groups[self._surface.neighbours[fit.map_index]].ravel()
-        size = self._num_groups
-        if size > 4 * len(group):  # a big map: renumber the groups in reach
-            _, group = np.unique(group, return_inverse=True)
-            size = int(group.max()) + 1
-        if self.config.map_error_correlation_m > 0:
-            leverage = self._surface.leverage[fit.map_index]  # (used, k)
-            normal = self.map_normals[fit.map_index]
-            parts = [weighted * normal[:, axis, None] for axis in range(2)]
+        weighted = fit.weighted_jacobian  # (3, n), zero where not used
+        if self._meat_parts == 2:
+            parts = (fit.normal[:, None, :] * weighted[None, :, :]).reshape(6, -1)  # (axis, k) rows
         else:
-            leverage = self._signed_leverage[fit.map_index]
-            parts = [weighted]
-        meat = np.zeros((3, 3))
-        for part in parts:
-            contribution = (part[:, None, :] * leverage[..., None]).reshape(-1, 3)
-            summed = np.stack([np.bincount(group, weights=contribution[:, k], minlength=size)
-                               for k in range(3)], axis=1)
-            meat += summed.T @ summed
-        return meat
+            parts = weighted
+        index = fit.map_index
+        parts = parts.T  # (n, columns)
+        keys = [self._meat_keys[index].ravel()]  # (n, columns): group * columns + column
+        values = [(parts * self._meat_weight.take(index)[:, None]).ravel()]
+        extra = np.flatnonzero(self._meat_extra.take(index))
+        if len(extra):  # the points whose samples reach into other groups too
+            extra_index = index[extra]
+            keys.append(self._meat_extra_keys[extra_index].ravel())  # (extra, G - 1, columns)
+            values.append((parts[extra][:, None, :] * self._meat_extra_weights[extra_index][:, :, None]).ravel())
+        keys, values = np.concatenate(keys), np.concatenate(values)
+        size = self._meat_size
+        width = self._meat_columns
+        if size > 4 * len(keys):  # a big map: renumber the groups in reach
+            groups, group = np.unique(keys // width, return_inverse=True)
+            keys = group.reshape(-1) * width + keys % width
+            size = len(groups)
+        summed = np.bincount(keys, weights=values, minlength=size * width).reshape(-1, 3)  # (group, axis) rows
+        return summed.T @ summed
 
     def _failed(self, reason, guess, num_points, **fields) -> RegistrationResult:
         defaults = dict(inlier_share=0.0, rms_residual_m=float("inf"), num_correspondences=0, iterations=0,
@@ -502,6 +724,64 @@ class ScanToMapRegistration:
             covariance=np.eye(3) * self.config.unconstrained_variance, information=np.zeros((3, 3)),
             **defaults)
 
+
+def _wrap(angle: float) -> float:
+    """se2.wrap_angle for one float."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _largest_eigenvalue_2x2(cov) -> float:
+    """Largest eigenvalue (>= 0) of the symmetric 2x2 block cov[:2, :2], in closed form."""
+    (a, b, _), (c, d, _) = cov[:2].tolist()
+    b = 0.5 * (b + c)
+    return max(0.5 * (a + d) + math.hypot(0.5 * (a - d), b), 0.0)
+
+
+def _eigh3(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """np.linalg.eigh of a symmetric 3x3 (the same LAPACK routine, without numpy's per-call checks)."""
+    values, vectors, info = _dsyevd(matrix, compute_v=1, lower=1)
+    if info != 0:
+        return np.linalg.eigh(matrix)
+    return values, vectors
+
+
+def _radians_covariance_and_information(covariance: np.ndarray, lever: float) -> tuple[np.ndarray, np.ndarray]:
+    """A covariance with yaw as arc length at ``lever`` -> (covariance, information) in (x, y, yaw
+    rad), both symmetrized: what the general path does with matrix operations, for 3x3 floats."""
+    (a, b, c), (d, e, f), (g, h, i) = covariance.tolist()
+    scale = 1.0 / lever
+    xy, xyaw, yyaw, yaw = 0.5 * (b + d), 0.5 * (c + g) * scale, 0.5 * (f + h) * scale, i * scale * scale
+    symmetric = np.array([[a, xy, xyaw], [xy, e, yyaw], [xyaw, yyaw, yaw]])
+    return symmetric, _inverse_spd3(symmetric)
+
+
+def _inverse_spd3(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive definite 3x3 by its adjugate (np.linalg.inv costs 5x more)."""
+    (a, b, c), (_, d, e), (_, _, f) = matrix.tolist()
+    co_a, co_b, co_c = d * f - e * e, c * e - b * f, b * e - c * d
+    determinant = a * co_a + b * co_b + c * co_c
+    if not determinant > 0.0 or not math.isfinite(determinant):
+        return np.linalg.inv(matrix)
+    return np.array([[co_a, co_b, co_c], [co_b, a * f - c * c, b * c - a * e],
+                     [co_c, b * c - a * e, a * d - b * b]]) / determinant
+
+
+def _sum_per_group(groups: np.ndarray, leverage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, k) group of each neighbour and its leverage -> (M, G) distinct groups and summed leverage
+    (padded with group 0 and weight 0), G the most distinct groups any row has."""
+    order = np.argsort(groups, axis=1, kind="stable")
+    groups = np.take_along_axis(groups, order, axis=1)
+    leverage = np.take_along_axis(leverage, order, axis=1)
+    first = np.ones(groups.shape, dtype=bool)
+    first[:, 1:] = groups[:, 1:] != groups[:, :-1]
+    slot = np.cumsum(first, axis=1) - 1
+    width = int(slot.max()) + 1 if slot.size else 1
+    rows = np.repeat(np.arange(len(groups)), groups.shape[1])
+    ids = np.zeros((len(groups), width), dtype=np.intp)
+    weights = np.zeros((len(groups), width))
+    ids[rows, slot.ravel()] = groups.ravel()
+    np.add.at(weights, (rows, slot.ravel()), leverage.ravel())
+    return ids, weights
 
 @dataclass(frozen=True, eq=False)
 class _MapSurface:

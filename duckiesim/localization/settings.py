@@ -117,11 +117,15 @@ class RecoveryConfig:
     max_reset_variance: float = 1.0  # caps the variance of an unconstrained direction after a reset
     min_jump_m: float = 0.2  # a relocalization this far from the estimate replaces it ...
     min_jump_deg: float = 10.0  # ... as does one this far in yaw
+    # hypotheses that have each explained this many scans, none failing, none leading: the map is
+    # symmetric here (a bare room): "uncertain", the estimate the best of them, its covariance spanning all
+    symmetric_min_checks: int = 10
 
     def __post_init__(self):
         if not isinstance(self.enabled, bool):
             raise ConfigError(f"recovery.enabled must be true or false, not {self.enabled!r}")
-        for name, high in (("elsewhere_min_checks", 10**6), ("max_hypotheses", 1000), ("max_failures", 10**6)):
+        for name, high in (("elsewhere_min_checks", 10**6), ("max_hypotheses", 1000), ("max_failures", 10**6),
+                           ("symmetric_min_checks", 10**6)):
             _check("recovery", name, getattr(self, name), 1 if name != "max_failures" else 0, high, integer=True)
         for name, low, high, low_open in (
                 ("uncertain_after_failures_s", 0.0, 3600.0, False), ("elsewhere_after_s", 0.0, 3600.0, False),
