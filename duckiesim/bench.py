@@ -103,25 +103,13 @@ def bench_localizer(quick: bool) -> dict:
     nominal run, wall and CPU, in this one process; a whole run's realtime factor; amcl's cost
     as a ratio to ekf-icp's (what travels between machines)."""
     from duckiesim.config import RunConfig
-    from duckiesim.runner import execute, prepare, summarize
+    from duckiesim.runner import prepare
 
     duration = 10.0 if quick else 60.0
     figures = {}
     for name in BENCH_LOCALIZERS:
         setup = prepare(RunConfig(duration=duration, localizer=name))
-        localizer, step_seconds = setup.localizer, []
-        original = localizer.step
-
-        def timed_step(measurement, original=original, step_seconds=step_seconds):
-            began = time.perf_counter()
-            estimate = original(measurement)
-            step_seconds.append(time.perf_counter() - began)
-            return estimate
-
-        localizer.step = timed_step
-        log, _, wall = execute(setup, progress=False)
-        metrics = summarize(setup, log, wall)
-        step_us = np.array(step_seconds) * 1e6
+        metrics, step_us, wall = _timed_run(setup)
         key = name.replace("-", "_")
         figures.update({f"localize_{key}_us_median": float(np.median(step_us)),
                         f"localize_{key}_us_p95": float(np.percentile(step_us, 95)),
@@ -378,7 +366,7 @@ def bench_worlds(quick: bool) -> dict:
     import tempfile
 
     from duckiesim.config import RunConfig
-    from duckiesim.runner import execute, prepare, summarize
+    from duckiesim.runner import prepare
 
     duration = 10.0 if quick else 60.0
     figures = {}
@@ -389,30 +377,18 @@ def bench_worlds(quick: bool) -> dict:
             began = time.perf_counter()
             setup = prepare(config)
             prepare_s = time.perf_counter() - began
-            localizer, step_seconds = setup.localizer, []
-            original = localizer.step
-
-            def timed_step(measurement, original=original, step_seconds=step_seconds):
-                began = time.perf_counter()
-                estimate = original(measurement)
-                step_seconds.append(time.perf_counter() - began)
-                return estimate
-
-            localizer.step = timed_step
-            log, _, wall = execute(setup, progress=False)
-            metrics = summarize(setup, log, wall)
-            step_us = np.array(step_seconds) * 1e6
+            metrics, step_us, wall = _timed_run(setup)
             figures.update({f"world_{key}_localize_ekf_icp_us_median": float(np.median(step_us)),
                             f"world_{key}_localize_ekf_icp_us_p95": float(np.percentile(step_us, 95)),
                             f"world_{key}_run_ekf_icp_realtime_factor": duration / wall,
                             f"world_{key}_prepare_s": prepare_s,
                             f"world_{key}_geoms": int(setup.simulation.model.ngeom),
                             f"world_{key}_map_resolution_m": float(setup.localization_map.grid.resolution),
-                            f"world_{key}_surface_lookup": localizer.registration.surface_lookup,
+                            f"world_{key}_surface_lookup": setup.localizer.registration.surface_lookup,
                             f"world_{key}_ekf_icp_ate_rmse_m": metrics["ate_rmse_m"],
                             f"world_{key}_ekf_icp_nees_mean": metrics["nees_mean"],
                             f"world_{key}_ekf_icp_corrections_applied": metrics["corrections_applied"],
-                            f"world_{key}_scans": len(log.stamps)})
+                            f"world_{key}_scans": metrics["scans"]})
     return figures
 
 
@@ -440,3 +416,21 @@ def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
 
 if __name__ == "__main__":
     print(json.dumps(run_bench(quick=True), indent=2))
+
+
+def _timed_run(setup):
+    """Run a prepared setup with its localizer's steps timed: (metrics, microseconds per step, wall s)."""
+    from duckiesim.runner import execute, summarize
+
+    localizer, step_seconds = setup.localizer, []
+    original = localizer.step
+
+    def timed_step(measurement):
+        began = time.perf_counter()
+        estimate = original(measurement)
+        step_seconds.append(time.perf_counter() - began)
+        return estimate
+
+    localizer.step = timed_step
+    log, _, wall = execute(setup, progress=False)
+    return summarize(setup, log, wall), np.array(step_seconds) * 1e6, wall
