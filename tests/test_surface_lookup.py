@@ -111,15 +111,15 @@ def test_a_map_too_big_for_a_table_uses_the_tree(monkeypatch):
 
 
 def test_short_steps_reuse_correspondences_without_changing_the_answer():
-    """refine_relinearize_m: after a short step the next one re-gates the same correspondences
-    instead of looking them up again. Gating and nearest neighbours make a registration's answer
+    """refine_relinearize_m (off by default): after a short step the next one re-gates the same
+    correspondences instead of looking them up again. Gating and nearest neighbours make a registration's answer
     unique only to about a third of its own stddev (with the k-d tree too: looking them up again
     from a pose a millimetre away moves it about as much): the two agree to that, and are as
     consistent."""
     room = room_world()
     rng = np.random.default_rng(11)
     map_points = sample_map(room, 0.01, 0.02 / np.sqrt(12), rng)
-    reuse = get_registration(map_config("grid-0.02"), map_points)
+    reuse = get_registration(map_config("grid-0.02", refine_relinearize_m=0.01), map_points)
     fresh = get_registration(map_config("grid-0.02", refine_relinearize_m=0.0), map_points)
     guess_cov = np.diag([0.003 ** 2, 0.003 ** 2, 0.002 ** 2])
     nees, apart = {"reuse": [], "fresh": []}, []

@@ -49,11 +49,15 @@ from duckiesim.localization.surface_lookup import MAX_TABLE_CELLS, SurfaceLookup
 
 FINE_STAGE_MODES = ("always", "after-coarse", "never")
 SURFACE_LOOKUP_MODES = ("table", "kd-tree")
-# the lookup table's cell is the map's resolution up to this: on a world made from a 0.05 m map,
-# 0.05 m cells moved the correspondences enough to change what the gate accepted (0.025 m cells
-# gave the tree's figures)
-MAX_DEFAULT_LOOKUP_CELL_M = 0.025
-MIN_DEFAULT_LOOKUP_CELL_M = 0.01  # finer maps: a finer table costs build time and memory, not accuracy
+
+
+def default_lookup_cell(map_resolution_m: float) -> float:
+    """The lookup table's cell for a map: its resolution up to 0.02 m (on the shipped 0.02 m maps
+    every simulated figure is the k-d tree's), a quarter of it for coarser maps: on the Intel log's
+    0.05 m map 0.025 m cells cost 98.7% -> 98.1% of poses within 10 cm, 0.0125 m cells gave the
+    tree's 98.6%; never below 0.01 m (a finer table costs build time and memory)."""
+    cell = map_resolution_m if map_resolution_m <= 0.02 else map_resolution_m / 4.0
+    return min(max(cell, 0.01), 0.02)
 
 
 def _floats(values) -> list:
@@ -97,8 +101,9 @@ class RegistrationConfig:
     # a step shorter than this (m; yaw as arc length at yaw_lever_m) keeps the last step's
     # correspondences and Jacobian: the next step only re-gates and re-weights the points with
     # their residuals moved by the step (exact for the fixed correspondences, to first order in
-    # yaw). A tracked scan's first step is ~1 mm, a fraction of the lookup cell; 0: always search again
-    refine_relinearize_m: float = 0.01
+    # yaw). Off (0: always search again): 0.01 m saved ~15% of a simulated scan with the same
+    # figures there, but on the Intel log it cost 98.6% -> 98.0% of poses within 10 cm (max 20 -> 27 cm)
+    refine_relinearize_m: float = 0.0
     normal_neighbors: int = 10  # map points in the PCA that fits each map point's line
     normal_radius_m: float = 0.15  # ... and no farther than this
     max_line_flatness: float = 0.2  # sqrt(lambda_min / lambda_max) of that PCA; above: no line
@@ -110,7 +115,7 @@ class RegistrationConfig:
     # precomputed once per map (surface_lookup.py; maps too big for one fall back to the tree),
     # "kd-tree" queries a k-d tree for every point at every step (what the table replaces)
     surface_lookup: str = "table"
-    surface_lookup_cell_m: float | None = None  # the table's cell; None: the map's resolution within [0.01, 0.025] m
+    surface_lookup_cell_m: float | None = None  # the table's cell; None: default_lookup_cell(map resolution)
 
     # --- noise model ---
     range_noise_stddev_m: float | None = None  # the laser's range noise (1 sigma); None: the sensor's
@@ -305,8 +310,7 @@ class ScanToMapRegistration:
         reach = max(config.refine_initial_gate_m, config.inlier_gate_m)
         self._lookup = None
         if config.surface_lookup == "table":
-            cell = config.surface_lookup_cell_m or min(max(config.map_resolution_m, MIN_DEFAULT_LOOKUP_CELL_M),
-                                                        MAX_DEFAULT_LOOKUP_CELL_M)
+            cell = config.surface_lookup_cell_m or default_lookup_cell(config.map_resolution_m)
             if table_cells(surface.point, cell, reach) <= MAX_TABLE_CELLS:
                 self._lookup = SurfaceLookup(surface.point, surface.neighbours, cell, reach, tree=self._tree,
                                              exact_reach_m=config.inlier_gate_m)
