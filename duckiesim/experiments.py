@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,8 +35,9 @@ from duckiesim import limits, outputs, resources
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError, DuckiesimError
 from duckiesim.localization import registry
+from duckiesim.sweep import mean_std_ci95, parse_sweep
 
-SCENARIO_KEYS = {"description", "run", "replay", "seeds", "variants", "columns", "isolate"}
+SCENARIO_KEYS = {"description", "run", "replay", "seeds", "variants", "columns", "isolate", "sweep"}
 VARIANT_KEYS = {"name", "run", "replay"}
 SUMMARY_COLUMNS = ("ate_rmse_m", "ate_max_m", "yaw_rmse_deg", "nees_mean", "nees_frac_below_chi2_99",
                    "corrections_applied", "corrections_rejected", "corrections_skipped", "realtime_factor")
@@ -78,6 +80,8 @@ class Run:
     config: RunConfig
     replay: object | None = None  # a replay's replay.ReplayOptions (its config: the localizer's settings)
     log_map: str | None = None  # a replay in a map the scenario builds: its name (Scenario.log_maps)
+    base_variant: str | None = None  # in a sweep: the variant of the file (``variant`` adds the cell)
+    cell: object = None  # in a sweep: its sweep.Cell
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,7 @@ class Scenario:
     kind: str = "run"  # run | replay
     log_maps: tuple[LogMap, ...] = ()
     files: tuple[tuple[str, str, str], ...] = ()  # a replay scenario's inputs: (where, as written, resolved)
+    sweep: object = None  # sweep.Sweep, or None
 
 
 # A variant's name is its folder below the scenario's (``/`` groups, as ``default/ekf-icp``):
@@ -267,11 +272,15 @@ def load_scenario(name_or_path: str) -> Scenario:
     if repeated:
         raise ConfigError(f"{path}: seeds: {configuration.show(repeated[0])} is given more than once (each seed's "
                           f"run has one folder)")
+    has_variants = bool(data.get("variants"))
     variants = data.get("variants") or [{"name": "default", kind: {}}]
     if not isinstance(variants, list):
         raise ConfigError(f"{path}: 'variants' must be a list")
-    if len(variants) * len(seeds) > limits.MAX_SCENARIO_RUNS:
-        raise ConfigError(f"{path}: {len(variants)} variants x {len(seeds)} seeds is more than the "
+    swept = parse_sweep(data["sweep"], str(path)) if "sweep" in data else None
+    cells = swept.cells if swept is not None else (None,)
+    if len(variants) * len(seeds) * len(cells) > limits.MAX_SCENARIO_RUNS:
+        raise ConfigError(f"{path}: {len(variants)} variants x {len(seeds)} seeds"
+                          f"{f' x {len(cells)} sweep cells' if swept else ''} is more than the "
                           f"{limits.MAX_SCENARIO_RUNS:,} runs a scenario may have")
     runs = []
     replays = _ReplayBuilder(path) if kind == "replay" else None
@@ -292,12 +301,21 @@ def load_scenario(name_or_path: str) -> Scenario:
         if "seed" in override:
             raise ConfigError(f"{where} ({variant['name']}): {kind}: seed is set by 'seeds', not in a variant")
         merged = _merge({k: v for k, v in base.items() if k != "map" or "map" not in override}, override)
-        for seed in seeds:
-            if replays is not None:
-                runs.append(replays.run(str(variant["name"]), seed, merged, f"{where} ({variant['name']})"))
-                continue
-            config = configuration.from_dict(RunConfig, {**merged, "seed": seed}, f"{where} ({variant['name']})")
-            runs.append(Run(str(variant["name"]), seed, config))
+        for cell in cells:
+            name = str(variant["name"])
+            settings, what = merged, f"{where} ({name})"
+            if cell is not None:
+                name = f"{name}/{cell.name}" if has_variants else cell.name
+                check_variant_name(name, f"{where} ({variant['name']}), sweep cell {cell.name}")
+                settings, what = _merge(merged, cell.override()), f"{where} ({variant['name']}), sweep cell {cell.name}"
+            for seed in seeds:
+                if replays is not None:
+                    run = replays.run(name, seed, settings, what)
+                else:
+                    run = Run(name, seed, configuration.from_dict(RunConfig, {**settings, "seed": seed}, what))
+                if cell is not None:
+                    run = dataclasses.replace(run, base_variant=str(variant["name"]), cell=cell)
+                runs.append(run)
     default_columns = REPLAY_SUMMARY_COLUMNS if kind == "replay" else SUMMARY_COLUMNS
     columns = data.get("columns", list(default_columns))
     known_columns = (REPLAY_COLUMNS if kind == "replay" else
@@ -325,8 +343,13 @@ def load_scenario(name_or_path: str) -> Scenario:
     isolate = data.get("isolate", False)
     if not isinstance(isolate, bool):
         raise ConfigError(f"{path}: 'isolate' must be true or false")
+    if swept is not None:
+        for metric in swept.plot:
+            if metric not in columns:
+                raise ConfigError(f"{path}: sweep: plot: {configuration.show(metric)} is not one of the scenario's "
+                                  f"columns ({', '.join(columns)})")
     return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs), tuple(columns), isolate, kind,
-                    tuple(replays.maps.values()) if replays else (), tuple(replays.files) if replays else ())
+                    tuple(replays.maps.values()) if replays else (), tuple(replays.files) if replays else (), swept)
 
 
 def resolve_data_path(value: str) -> Path:
@@ -462,16 +485,25 @@ def summarize(scenario: Scenario, rows: list[dict]) -> dict:
     for variant in dict.fromkeys(row["variant"] for row in rows):
         chosen = [row for row in rows if row["variant"] == variant]
         entry = {"variant": variant, "runs": len(chosen)}
+        if "cell" in chosen[0]:
+            entry.update({key: chosen[0][key] for key in ("base_variant", "cell", "sweep")})
         for column in columns:
             values = [row.get(column) for row in chosen]
             numbers = [v for v in values if isinstance(v, (int, float))]
+            statistics = mean_std_ci95(numbers)
             entry[f"{column}_mean"] = float(np.mean(numbers)) if numbers else None
             entry[f"{column}_max"] = float(np.max(numbers)) if numbers else None
+            entry[f"{column}_std"] = statistics["std"]  # sample standard deviation over seeds
+            entry[f"{column}_ci95"] = statistics["ci95"]  # half-width of the mean's 95% interval (Student t)
             if column in NEVER_COLUMNS:
                 entry[f"{column}_runs"] = len(numbers)
         per_variant.append(entry)
-    return {"scenario": scenario.name, "description": scenario.description, "columns": columns,
-            "runs": rows, "variants": per_variant}
+    summary = {"scenario": scenario.name, "description": scenario.description, "columns": columns,
+               "runs": rows, "variants": per_variant}
+    if scenario.sweep is not None:
+        summary["sweep"] = {"mode": scenario.sweep.mode, "keys": list(scenario.sweep.keys),
+                            "plot": list(scenario.sweep.plot) or columns[:2], "cells": len(scenario.sweep.cells)}
+    return summary
 
 
 def summary_markdown(summary: dict) -> str:
@@ -490,6 +522,17 @@ def summary_markdown(summary: dict) -> str:
             if f"{column}_runs" in entry and column in has:
                 cells[columns.index(column)] += f" ({entry[f'{column}_runs']}/{entry['runs']} runs)"
         lines.append(f"| {entry['variant']} | {entry['runs']} | " + " | ".join(cells) + " |")
+    if summary.get("sweep"):
+        keys = summary["sweep"]["keys"]
+        lines += ["", f"Per sweep cell ({summary['sweep']['mode']}; mean +- 95% confidence interval over seeds, "
+                      f"Student t):", "", "| variant | " + " | ".join(keys) + " | runs | " + " | ".join(columns) + " |",
+                  "|---|" + "---|" * (len(keys) + 1 + len(columns))]
+        for entry in summary["variants"]:
+            values = [_format(entry.get("sweep", {}).get(key)) for key in keys]
+            cells = [_format(entry[f"{c}_mean"]) + ("" if entry[f"{c}_ci95"] is None else
+                                                    f" +- {_format(entry[f'{c}_ci95'])}") for c in columns]
+            lines.append(f"| {entry.get('base_variant', entry['variant'])} | " + " | ".join(values) +
+                         f" | {entry['runs']} | " + " | ".join(cells) + " |")
     if summary.get("maps"):
         lines += ["", "Maps built from logs (OUT/<scenario>/maps/; relations: the map's own poses):", "",
                   "| map | from | poses | scans | scans used | surface spread m | relations | relations m "
@@ -505,48 +548,6 @@ def summary_markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _run_in_this_process(config: RunConfig, folder: Path) -> tuple[dict, bool]:
-    from duckiesim.runner import run
-
-    result = run(config, folder, progress=False, overwrite=True)  # the scenario's own folders
-    return result.metrics, result.interrupted
-
-
-def _run_isolated(config: RunConfig, folder: Path) -> tuple[dict, bool]:
-    """In a child process of its own; adds the child's peak resident memory."""
-    metrics, interrupted = _run_in_this_process(config, folder)
-    metrics["peak_rss_mb"] = _peak_rss_mb()
-    return metrics, interrupted
-
-
-def _peak_rss_mb() -> float:
-    """This process's peak resident memory. Linux keeps getrusage's ru_maxrss across exec (a child
-    started from a big parent reports the parent's peak), so VmHWM is read where there is one."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / 1024.0  # kB
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def _replay_in_this_process(config: RunConfig, options, folder: Path, progress: bool = False) -> tuple[dict, bool]:
-    from duckiesim.replay import replay
-
-    result = replay(config, options, folder, progress=progress, overwrite=True)  # the scenario's own folders
-    return result.metrics, result.interrupted
-
-
-def _replay_isolated(config: RunConfig, options, folder: Path) -> tuple[dict, bool]:
-    """In a child process of its own; adds the child's peak resident memory."""
-    metrics, interrupted = _replay_in_this_process(config, options, folder)
-    metrics["peak_rss_mb"] = _peak_rss_mb()
-    return metrics, interrupted
-
-
 def _row_metrics(metrics: dict) -> dict:
     """A replay's metrics with its relations_estimate flattened into relations_* columns."""
     relations = metrics.get("relations_estimate") or {}
@@ -557,79 +558,142 @@ MAP_FIGURES = ("source", "poses", "scans", "scans_used", "occupied_cells", "surf
                "front_end_failed_scans", "wall_seconds", "interrupted")
 
 
-def _build_log_maps(scenario: Scenario, folder: Path, progress: bool) -> tuple[dict, bool]:
-    """The scenario's maps from logs, into folder/maps/: ({name: figures}, interrupted)."""
-    from duckiesim.logmap import build_log_map
-
-    built = {}
-    for log_map in scenario.log_maps:
-        prefix = folder / MAPS_FOLDER / log_map.name
-        prefix.parent.mkdir(parents=True, exist_ok=True)
-        figures = build_log_map(log_map.options, log_map.mapping, prefix, progress=progress)
-        entry = {"map": f"{prefix}.yaml", **{key: figures.get(key) for key in MAP_FIGURES}}
-        relations = figures.get("relations")
-        if relations:
-            entry.update({column: relations[key] for column, key in RELATION_COLUMNS.items() if key in relations})
-        built[log_map.name] = entry
-        if figures["interrupted"]:
-            return built, True
-    return built, False
+def map_entry(prefix: Path, figures: dict) -> dict:
+    """What a scenario's summary keeps of a map it built from a log."""
+    entry = {"map": f"{prefix}.yaml", **{key: figures.get(key) for key in MAP_FIGURES}}
+    relations = figures.get("relations")
+    if relations:
+        entry.update({column: relations[key] for column, key in RELATION_COLUMNS.items() if key in relations})
+    return entry
 
 
-def run_scenario(scenario: Scenario, out: Path, progress: bool = True) -> tuple[dict, bool]:
-    """Run every (variant, seed); returns (summary, interrupted). Finished runs are whole on disk.
-    A replay scenario first builds its maps from logs (once each, shared by its variants)."""
+def _map_tasks(scenario: Scenario, folder: Path) -> list:
+    from duckiesim.executor import Task, digest
+
+    return [Task("map", folder / MAPS_FOLDER / log_map.name, log_map=log_map,
+                 digest=digest("map", configuration.to_dict(log_map.options), configuration.to_dict(log_map.mapping)))
+            for log_map in scenario.log_maps]
+
+
+def _run_task(scenario: Scenario, item: Run, folder: Path, maps: dict, map_digests: dict):
+    from duckiesim.executor import Task, digest
+
+    config = item.config
+    if item.log_map is not None:
+        config = dataclasses.replace(config, map=maps[item.log_map]["map"])
+    kind = "replay" if item.replay is not None else "run"
+    replay = configuration.to_dict(item.replay) if item.replay is not None else None
+    return Task(kind, folder / item.variant / f"seed{item.seed}", config, item.replay, isolate=scenario.isolate,
+                digest=digest(kind, configuration.to_dict(config), replay, map_digests.get(item.log_map)))
+
+
+def run_scenario(scenario: Scenario, out: Path, progress: bool = True, workers: int | None = 1,
+                 ray_address=None, fresh: bool = False) -> tuple[dict, bool]:
+    """Run every (variant, cell, seed) of one scenario; returns (summary, interrupted)."""
+    (summary, interrupted), = run_scenarios([scenario], out, progress, workers, ray_address, fresh)[0]
+    return summary, interrupted
+
+
+def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, workers: int | None = None,
+                  ray_address=None, fresh: bool = False) -> tuple[list[tuple[dict, bool]], dict]:
+    """Run the scenarios' runs together (on every core by default: see duckiesim.executor), maps
+    from logs first; returns ([(summary, interrupted)] per scenario, the execution's figures).
+    Runs whose files are whole from an earlier call with the same settings are kept, not rerun
+    (``fresh``: rerun them). Finished runs are whole on disk; a summary is written per scenario."""
     from tqdm import tqdm
 
-    folder = out / scenario.name
-    rows, interrupted = [], False
-    maps: dict = {}
-    if scenario.log_maps:
-        try:
-            maps, interrupted = _build_log_maps(scenario, folder, progress)
-        except KeyboardInterrupt:
-            interrupted = True
-    pool = None
-    if scenario.isolate and not interrupted:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+    from duckiesim.executor import finished, make_executor, rss_mb
 
-        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"), max_tasks_per_child=1)
-    runs = () if interrupted else scenario.runs
-    with tqdm(total=len(scenario.runs), unit="run", disable=not progress, desc=scenario.name) as bar:
-        for item in runs:
-            run_folder = folder / item.variant / f"seed{item.seed}"
-            config = item.config
-            if item.log_map is not None:
-                config = dataclasses.replace(config, map=maps[item.log_map]["map"])
-            try:
-                if item.replay is not None and pool is None:
-                    metrics, run_interrupted = _replay_in_this_process(config, item.replay, run_folder, progress)
-                elif item.replay is not None:
-                    metrics, run_interrupted = pool.submit(_replay_isolated, config, item.replay, run_folder).result()
-                elif pool is None:
-                    metrics, run_interrupted = _run_in_this_process(config, run_folder)
-                else:
-                    metrics, run_interrupted = pool.submit(_run_isolated, config, run_folder).result()
-            except KeyboardInterrupt:
-                interrupted = True
-                break
-            if run_interrupted:  # Ctrl-C inside the run: its partial files are whole too
-                interrupted = True
-                break
+    executor = make_executor(workers, ray_address)
+    started, rss_start = time.perf_counter(), rss_mb()
+    figures = {"executor": executor.description, "runs": 0, "resumed": 0, "task_seconds": 0.0}
+    interrupted = False
+
+    def execute(tasks, done, bar) -> bool:
+        """Resumed tasks first (no work), the others through the executor."""
+        todo = []
+        for index, task in enumerate(tasks):
+            outcome = None if fresh else finished(task)
+            if outcome is None:
+                todo.append(index)
+                continue
+            figures["resumed"] += 1
+            done(index, outcome)
+            bar.update()
+
+        def one(position, outcome):
+            figures["task_seconds"] += outcome.seconds
+            figures["runs"] += not outcome.interrupted
+            done(todo[position], outcome)
+            bar.update(not outcome.interrupted)
+            bar.set_postfix_str(f"rss {rss_mb():.0f} MB", refresh=False)
+
+        return executor.run([tasks[index] for index in todo], one) if todo else False
+
+    folders = [out / scenario.name for scenario in scenarios]
+    map_tasks = [(number, task) for number, scenario in enumerate(scenarios)
+                 for task in _map_tasks(scenario, folders[number])]
+    maps: list[dict] = [{} for _ in scenarios]
+    map_digests: list[dict] = [{} for _ in scenarios]
+    if map_tasks:
+        def map_done(index, outcome):
+            number, task = map_tasks[index]
+            if not outcome.interrupted:
+                maps[number][task.log_map.name] = outcome.metrics
+                map_digests[number][task.log_map.name] = task.digest
+
+        with tqdm(total=len(map_tasks), unit="map", disable=not progress, desc="maps from logs") as bar:
+            interrupted = execute([task for _, task in map_tasks], map_done, bar)
+    runs = [(number, item) for number, scenario in enumerate(scenarios) for item in scenario.runs]
+    outcomes: dict[int, object] = {}
+    if not interrupted:
+        run_tasks = [_run_task(scenarios[number], item, folders[number], maps[number], map_digests[number])
+                     for number, item in runs]
+
+        def run_done(index, outcome):
+            if not outcome.interrupted:
+                outcomes[index] = outcome.metrics
+
+        with tqdm(total=len(run_tasks), unit="run", disable=not progress,
+                  desc=scenarios[0].name if len(scenarios) == 1 else "experiments") as bar:
+            interrupted = execute(run_tasks, run_done, bar)
+    wall = time.perf_counter() - started
+    count = max(1, figures["runs"])
+    parallel = getattr(executor, "workers", 1)
+    figures.update({"interrupted": interrupted, "wall_seconds": wall, "parent_rss_mb_start": rss_start, "parent_rss_mb_end": rss_mb(),
+                    "overhead_seconds_per_run": max(0.0, wall * parallel - figures["task_seconds"]) / count
+                    if figures["runs"] else None, "workers": parallel})
+    results = []
+    for number, scenario in enumerate(scenarios):
+        rows = []
+        for index, (owner, item) in enumerate(runs):
+            if owner != number or index not in outcomes:
+                continue
+            metrics = outcomes[index]
             if item.replay is not None:
                 metrics = _row_metrics(metrics)
-            row = {"variant": item.variant, "seed": item.seed, "folder": str(run_folder)}
+            row = {"variant": item.variant, "seed": item.seed, "folder": str(folders[number] / item.variant /
+                                                                               f"seed{item.seed}")}
+            if item.cell is not None:
+                row.update({"base_variant": item.base_variant, "cell": item.cell.name,
+                            "sweep": dict(item.cell.values)})
             if item.replay is not None:
-                row["map"] = item.log_map or config.map
+                row["map"] = item.log_map or item.config.map
             rows.append({**row, **{k: metrics.get(k) for k in scenario.columns if k in metrics}})
-            bar.update()
-    if pool is not None:
-        pool.shutdown(wait=True, cancel_futures=True)
-    summary = summarize(scenario, rows)
-    if scenario.log_maps:
-        summary["maps"] = maps
-    summary["interrupted"] = interrupted
+        summary = summarize(scenario, rows)
+        if scenario.log_maps:
+            summary["maps"] = maps[number]
+        summary["interrupted"] = interrupted and len(rows) < len(scenario.runs)
+        write_summary(scenario, summary, folders[number])
+        results.append((summary, summary["interrupted"]))
+    return results, figures
+
+
+def write_summary(scenario: Scenario, summary: dict, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
     outputs.write_json(folder / "summary.json", summary)
     outputs.atomic_write_text(folder / "summary.md", summary_markdown(summary))
-    return summary, interrupted
+    if scenario.sweep is not None and summary["runs"]:
+        from duckiesim.report import write_sweep_plot
+
+        write_sweep_plot(folder / "summary.png", summary)

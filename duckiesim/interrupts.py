@@ -73,5 +73,10 @@ def exit_status() -> int:
     return EXIT_SIGTERM if _state["last"] == signal.SIGTERM else EXIT_SIGINT
 
 
+def last_signal() -> int | None:
+    """The signal that last asked to stop, if any (to pass it on to worker processes)."""
+    return _state["last"]
+
+
 def reset() -> None:
     _state["last"] = None

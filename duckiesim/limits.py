@@ -22,6 +22,7 @@ MAX_ROUTE_POINTS = 2_000_000  # a route densified every 5 cm: 100 km of path
 MAX_RUN_SCANS = 35_000_000  # 10 days at 40 Hz: ~7 GB of TUM files, ~10 GB of per-scan log
 MAX_SAVED_RANGES = 500_000_000  # --save-scans: 2 GB of float32 ranges, held whole to write scans.npz
 MAX_SCENARIO_RUNS = 10_000  # variants x seeds of one scenario (all shipped ones: 278)
+MAX_WORKERS = 1024  # experiment --workers
 
 # --- the laser (real 2D lidars: 180-25,000 beams, 1-100 Hz, 4-250 m, 50k-250k beams/s) ---
 MAX_LASER_SAMPLES = 100_000

@@ -182,3 +182,57 @@ def _save(figure, path: Path) -> None:
     figure.savefig(buffer, format="png", metadata={"Software": None})
     plt.close(figure)
     outputs.atomic_write_bytes(path, buffer.getvalue())
+
+
+def write_sweep_plot(path: Path, summary: dict) -> None:
+    """``summary.png`` of a sweep: one column per swept key, one row per plotted metric; each
+    variant (localizer) its own series, side by side: the mean over every run at that value of
+    the key (the other keys and the seeds pooled) with its 95% confidence interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from duckiesim.sweep import mean_std_ci95
+
+    sweep, rows = summary["sweep"], summary["runs"]
+    keys, metrics = sweep["keys"], [m for m in sweep["plot"] if any(m in row for row in rows)]
+    variants = list(dict.fromkeys(row["base_variant"] for row in rows))
+    figure, axes = plt.subplots(max(1, len(metrics)), len(keys), figsize=(4.2 * len(keys), 3.2 * max(1, len(metrics))),
+                                dpi=100, squeeze=False)
+    for column, key in enumerate(keys):
+        values = list(dict.fromkeys(_hashable(row["sweep"][key]) for row in rows))
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        if numeric:
+            values.sort()
+        for row_index, metric in enumerate(metrics):
+            axis = axes[row_index][column]
+            for number, variant in enumerate(variants):
+                chosen = [row for row in rows if row["base_variant"] == variant]
+                if sweep["mode"] == "random" and numeric:  # every sample a point: no two share a value
+                    xs = [row["sweep"][key] for row in chosen if isinstance(row.get(metric), (int, float))]
+                    ys = [row[metric] for row in chosen if isinstance(row.get(metric), (int, float))]
+                    axis.plot(xs, ys, "o", ms=4, alpha=0.7, label=variant)
+                    continue
+                stats = [mean_std_ci95(row.get(metric) for row in chosen if _hashable(row["sweep"][key]) == value)
+                         for value in values]
+                offset = (number - (len(variants) - 1) / 2) * 0.08
+                xs = (values if numeric else np.arange(len(values)) + offset)
+                kept = [(x, s) for x, s in zip(xs, stats) if s["mean"] is not None]
+                if not kept:
+                    continue
+                axis.errorbar([x for x, _ in kept], [s["mean"] for _, s in kept],
+                              yerr=[s["ci95"] or 0.0 for _, s in kept], marker="o", ms=4, capsize=3, label=variant)
+            if not numeric:
+                axis.set_xticks(np.arange(len(values)), [str(v) for v in values], rotation=20)
+            axis.set_xlabel(key)
+            axis.set_ylabel(metric)
+            axis.grid(alpha=0.3)
+            if row_index == 0 and column == 0 and len(variants) > 1:
+                axis.legend(fontsize=8)
+    figure.suptitle(f"{summary['scenario']}: {sweep['mode']} sweep, mean and 95% confidence interval over runs")
+    _save(figure, path)
+
+
+def _hashable(value):
+    return tuple(value) if isinstance(value, list) else value

@@ -80,8 +80,8 @@ def test_ctrl_c_keeps_finished_runs_whole_and_exits_nonzero(tmp_path, capsys, mo
             raise KeyboardInterrupt
         return real_run(*args, **kwargs)
 
-    monkeypatch.setattr(run_module, "run", run_then_interrupt)
-    code = main(["experiment", str(path), "--out", str(tmp_path / "out"), "--no-progress"])
+    monkeypatch.setattr(run_module, "run", run_then_interrupt)  # seen in this process only: --workers 1
+    code = main(["experiment", str(path), "--out", str(tmp_path / "out"), "--no-progress", "--workers", "1"])
     assert code == 130
     assert "finished runs' files are whole in" in capsys.readouterr().err
     first = tmp_path / "out" / "tiny" / "plain" / "seed0"
