@@ -157,6 +157,7 @@ class Kidnap:
 
 from duckiesim.localization.settings import AmclConfig, LocalizerConfig  # noqa: E402
 from duckiesim.mapping import MappingConfig  # noqa: E402
+from duckiesim.bagwriter import BagConfig  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -189,6 +190,7 @@ class RunConfig:
     mapping: MappingConfig = field(default_factory=MappingConfig)  # duckiesim map
     world_changes: WorldChanges = field(default_factory=WorldChanges)
     kidnap: Kidnap | None = None
+    bag: BagConfig = field(default_factory=BagConfig)  # --bag DIR: topic and frame names
 
     def __post_init__(self):
         check_number("duration", self.duration, 0.0, limits.MAX_DURATION_S, low_open=True,

@@ -138,22 +138,44 @@ class _MapBuilder:
 
 
 def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True, driver=None,
-              realtime: bool = False) -> dict:
+              realtime: bool = False, bag: Path | None = None) -> dict:
     """Drive ``run_config``'s world (its ``mapping`` section says how to map) through the run loop,
-    build the grid and measure it; writes PREFIX.pgm/.yaml/.tum/.json/.config.yaml."""
+    build the grid and measure it; writes PREFIX.pgm/.yaml/.tum/.json/.config.yaml. ``bag``: a
+    ROS 2 bag of the run (bagwriter: ``/estimate`` the front end's poses, ``/map`` the map built)."""
     map_config = run_config.mapping
     run_config = dataclasses.replace(run_config, localizer="none")
     setup = prepare(run_config, driver)
     check_returns(run_config, setup.robot.laser, map_config)
     builder = _MapBuilder(setup, map_config)
-    log, interrupted, wall = execute(setup, progress=progress, realtime=realtime, on_step=builder)
-    with interrupts.deferred() as stop:  # a signal now marks the map interrupted, and costs no file
-        figures = _finish(setup, builder, map_config, run_config, prefix, interrupted, wall, stop)
+    recorder, on_step = None, builder
+    if bag is not None:
+        from duckiesim import bagwriter
+
+        recorder = bagwriter.recorder_for_run(bag, setup)  # no localizer: no map until the end
+
+        def on_step(index, frame, estimate):
+            used = len(builder.stamps)
+            builder(index, frame, estimate)
+            pose = builder.estimated[-1] if len(builder.stamps) > used else None  # the front end's, at scans it took
+            recorder.record(frame.stamp, frame.ranges, frame.odom_T_base, frame.map_T_base, pose,
+                            None if pose is None else np.zeros((3, 3)))
+    try:
+        log, interrupted, wall = execute(setup, progress=progress, realtime=realtime, on_step=on_step)
+        with interrupts.deferred() as stop:  # a signal now marks the map interrupted, and costs no file
+            figures = _finish(setup, builder, map_config, run_config, prefix, interrupted, wall, stop, recorder)
+    except KeyboardInterrupt:
+        if recorder is not None:
+            recorder.close()
+        raise
+    except BaseException:
+        if recorder is not None:
+            recorder.abort()
+        raise
     return figures
 
 
 def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: RunConfig, prefix: Path | None,
-            interrupted: bool, wall: float, stop: interrupts.Stop) -> dict:
+            interrupted: bool, wall: float, stop: interrupts.Stop, recorder=None) -> dict:
     if not builder.stamps:
         raise ConfigError(f"map: the run ended before the first scan it would use "
                           f"(duration {run_config.duration:g} s)")
@@ -161,6 +183,9 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
     stamps, hits, grazing_hits = builder.stamps, builder.hits, builder.grazing_hits
     grid_seconds, front_end_seconds = builder.grid_seconds, builder.front_end_seconds
     grid = _crop(mapper.to_grid(), lattice=builder.lattice)
+    if recorder is not None:  # the map built, at the last scan the grid took; the bag closed whole
+        recorder.write_map(grid, stamps[-1])
+        recorder.close()
     polygons, circles = obstacle_shapes(setup.world.obstacles)
     from duckiesim.maps import sample_surface_points
 

@@ -255,9 +255,11 @@ def prepare_replay(config: RunConfig, options: ReplayOptions) -> ReplaySetup:
 NOTHING_TO_DRAW = Drawables()
 
 
-def execute_replay(setup: ReplaySetup, viz: Viz | None = None, progress: bool = True) -> tuple[RunLog, bool, float]:
-    """The loop: each scan to the localizer, its estimate and CPU time logged. Returns (log,
-    interrupted, wall s); a signal stops it between scans."""
+def execute_replay(setup: ReplaySetup, viz: Viz | None = None, progress: bool = True,
+                   recorder=None) -> tuple[RunLog, bool, float]:
+    """The loop: each scan to the localizer, its estimate and CPU time logged (and to ``recorder``,
+    a bagwriter.BagRecorder, if given). Returns (log, interrupted, wall s); a signal stops it
+    between scans."""
     from tqdm import tqdm
 
     viz = viz or NullViz()
@@ -285,6 +287,10 @@ def execute_replay(setup: ReplaySetup, viz: Viz | None = None, progress: bool = 
                 frame = _Frame(measurement.stamp, reference if known else no_pose, measurement.odom_T_base,
                                measurement.ranges)
                 records.append(frame, estimate, False, cpu_s)  # all of a scan or none of it
+                if recorder is not None:
+                    recorder.record(measurement.stamp, measurement.ranges, measurement.odom_T_base,
+                                    reference if known else None, estimate.map_T_base, estimate.covariance,
+                                    twist=measurement.cmd_vel)
                 drawables = localizer.drawables() if viz.draws_localizer else NOTHING_TO_DRAW
                 viz.log_step(step, dataclasses.replace(frame, map_T_base=frame.map_T_base if known else None),
                              estimate, drawables)
@@ -393,7 +399,7 @@ def _resolved_config(setup: ReplaySetup) -> dict:
     """config.yaml: the sections of a run's configuration a localizer reads, and the replay's."""
     config = to_dict(setup.config)
     resolved = {key: config[key] for key in ("seed", "localizer", "initial_pose", "map", "localization", "amcl",
-                                             "localizer_options")}
+                                             "localizer_options", "bag")}
     resolved["localizer"] = setup.localizer_name
     resolved["replay"] = to_dict(setup.options)
     return resolved
@@ -427,11 +433,20 @@ def write_replay_outputs(setup: ReplaySetup, records: RunLog, metrics: dict, out
 
 
 def run_replay(setup: ReplaySetup, out: Path | None = None, viz: Viz | None = None, progress: bool = True,
-               overwrite: bool = False) -> ReplayResult:
+               overwrite: bool = False, bag: Path | None = None) -> ReplayResult:
     """The prepared replay, its files in ``out`` (held for this replay alone; a previous run's or
-    replay's results refused unless ``overwrite``)."""
+    replay's results refused unless ``overwrite``); ``bag``: a new ROS 2 bag of it (bagwriter)."""
+
+    def loop():
+        if bag is None:
+            return execute_replay(setup, viz, progress)
+        from duckiesim import bagwriter
+
+        recorder = bagwriter.recorder_for_replay(bag, setup)
+        return bagwriter.recording(recorder, lambda: execute_replay(setup, viz, progress, recorder))
+
     records, metrics, interrupted = loop_and_write(
-        out, RESULT_FILES, overwrite, viz, lambda: execute_replay(setup, viz, progress),
+        out, RESULT_FILES, overwrite, viz, loop,
         lambda records, wall_seconds: summarize_replay(setup, records, wall_seconds),
         lambda records, metrics, folder, stop: write_replay_outputs(setup, records, metrics, folder, stop=stop))
     return ReplayResult(setup, records, metrics, interrupted, Path(out) if out else None)

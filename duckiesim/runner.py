@@ -471,20 +471,35 @@ def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: b
 
 
 def run(config: RunConfig, out: Path | None = None, viz: Viz | None = None, progress: bool = True,
-        driver: Driver | None = None, realtime: bool = False, localizer=None, overwrite: bool = False) -> RunResult:
+        driver: Driver | None = None, realtime: bool = False, localizer=None, overwrite: bool = False,
+        bag: Path | None = None) -> RunResult:
     """One run. ``driver``: drive with this instead of ``config.trajectory``; ``localizer``: localize
     with this object (or factory of a LocalizerContext) instead of ``config.localizer``. ``out``
     may not hold another run's results unless ``overwrite`` (which removes them first), and only
-    one run writes to it at a time."""
-    return run_setup(prepare(config, driver, localizer), out, viz, progress, realtime, overwrite)
+    one run writes to it at a time; ``bag``: a new ROS 2 bag folder (see run_setup)."""
+    if bag is not None:
+        from duckiesim.bagwriter import check_bag_path
+
+        check_bag_path(bag)
+    return run_setup(prepare(config, driver, localizer), out, viz, progress, realtime, overwrite, bag)
 
 
 def run_setup(setup: Setup, out: Path | None = None, viz: Viz | None = None, progress: bool = True,
-              realtime: bool = False, overwrite: bool = False) -> RunResult:
+              realtime: bool = False, overwrite: bool = False, bag: Path | None = None) -> RunResult:
     """``run`` of a prepared setup (the command line prepares first, so that a fault opens no
-    recording)."""
+    recording). ``bag``: also stream a ROS 2 bag there (duckiesim.bagwriter), closed whole when the
+    loop ends, before the result files."""
+
+    def loop():
+        if bag is None:
+            return execute(setup, viz, progress, realtime)
+        from duckiesim import bagwriter
+
+        recorder = bagwriter.recorder_for_run(bag, setup)
+        return bagwriter.recording(recorder, lambda: execute(setup, viz, progress, realtime, on_step=recorder.on_step))
+
     log, metrics, interrupted = loop_and_write(
-        out, RESULT_FILES, overwrite, viz, lambda: execute(setup, viz, progress, realtime),
+        out, RESULT_FILES, overwrite, viz, loop,
         lambda log, wall_seconds: summarize(setup, log, wall_seconds),
         lambda log, metrics, folder, stop: write_outputs(setup, log, metrics, folder, stop=stop))
     return RunResult(setup.config, log, metrics, interrupted, Path(out) if out else None)
