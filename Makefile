@@ -4,12 +4,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-slow bench maps clean
+.PHONY: setup demo test test-slow bench maps clean browser
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[test,ray]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -28,6 +28,10 @@ bench: $(STAMP)
 
 clean:
 	rm -rf out
+
+# The browser tests/test_webview.py drives (headless, software-rendered): Debian's chromium.
+browser:
+	command -v chromium >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
 
 # Rebuild the shipped maps from the shipped worlds (slam poses, deterministic).
 maps: $(STAMP)

@@ -6,6 +6,7 @@ A user's mistake exits with status 2 and one line ``duckiesim: error: <what, whe
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import os
@@ -104,6 +105,24 @@ def _log_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--base-frame", default=None, help="... to this one (default base_link)")
 
 
+def _workers(text: str) -> int:
+    from duckiesim import limits
+
+    try:
+        count = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 1 <= count <= limits.MAX_WORKERS:
+        raise argparse.ArgumentTypeError(f"{count} is not from 1 to {limits.MAX_WORKERS}")
+    return count
+
+
+def _port(text: str) -> int:
+    from duckiesim.webview import port_number
+
+    return port_number(text)
+
+
 def _stddev_pair(text: str) -> tuple[float, float]:
     return _numbers(text, "M,DEG", finite=False)  # the replay checks the values, naming its option
 
@@ -149,9 +168,16 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--save-scans", action="store_const", const=True, default=None, help="write scans.npz")
     run.add_argument("--out", default=None, help="folder for the result files")
     run.add_argument("--overwrite", action="store_true", help="replace a previous run's results in --out")
+    run.add_argument("--bag", default=None, metavar="DIR",
+                     help="also write a ROS 2 bag (MCAP) there: scan, odom, tf, map, ground truth, estimate, clock "
+                          "(a new folder: never overwritten)")
     views = run.add_mutually_exclusive_group()
     views.add_argument("--rrd", default=None, help="write a rerun recording")
     views.add_argument("--spawn", action="store_true", help="stream to a rerun viewer")
+    run.add_argument("--web", nargs="?", const="", default=None, metavar="[ADDRESS:]PORT",
+                     help="stream to rerun's web viewer, served on ADDRESS (default 127.0.0.1) and PORT (default "
+                          "9090; the data on PORT + 1); prints the URL to open; a finished run keeps serving until "
+                          "Ctrl-C; with --rrd, writes the file too")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     _robot_options(run)
 
@@ -173,6 +199,9 @@ def _build_parser() -> argparse.ArgumentParser:
     _robot_options(mapping)
     mapping.add_argument("--seed", type=int, default=None)
     mapping.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.pgm/.yaml/.tum/.json")
+    mapping.add_argument("--bag", default=None, metavar="DIR",
+                         help="also write a ROS 2 bag (MCAP) of the mapping run there: /estimate the front end's "
+                              "poses, /map the map built (a new folder: never overwritten)")
     mapping.add_argument("--no-progress", action="store_true")
     mapping.add_argument("--log", default=None, metavar="SOURCE",
                          help="map a recorded log (CARMEN .log/.gz/.xz, ROS 1 .bag, ROS 2 bag folder) instead of a "
@@ -215,6 +244,8 @@ def _build_parser() -> argparse.ArgumentParser:
                            help="matching a reference by stamps: within this (default 0.01 s)")
     replaying.add_argument("--out", default=None, help="folder for the result files")
     replaying.add_argument("--overwrite", action="store_true", help="replace previous results in --out")
+    replaying.add_argument("--bag", default=None, metavar="DIR",
+                           help="also write a ROS 2 bag (MCAP) of the replay there (a new folder: never overwritten)")
     replaying.add_argument("--rrd", default=None, help="write a rerun recording")
     replaying.add_argument("--no-progress", action="store_true", help="no progress bar")
     _log_options(replaying)
@@ -224,6 +255,23 @@ def _build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--list", action="store_true", help="list the scenarios")
     experiment.add_argument("--out", default="out/experiments", help="output folder (default out/experiments)")
     experiment.add_argument("--no-progress", action="store_true")
+    experiment.add_argument("--workers", type=_workers, default=None, metavar="N",
+                            help="runs in N worker processes at once (default: every core; 1: one after another, "
+                                 "in this process)")
+    experiment.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                            help="run on a Ray cluster (ADDRESS: its head, as ray start printed it; none: "
+                                 "RAY_ADDRESS or a local one); needs the ray extra")
+    experiment.add_argument("--fresh", action="store_true",
+                            help="rerun every run (by default runs whose files are whole from the same settings "
+                                 "are kept)")
+
+    view = commands.add_parser("view", help="serve rerun's web viewer for a recording (no display needed)")
+    view.add_argument("source", metavar="RUN_DIR|FILE.rrd", help="a run's --out folder (the .rrd in it) or a recording")
+    view.add_argument("--port", type=_port, default=None,
+                      help="the viewer's page on this port (default 9090; 0: a free one)")
+    view.add_argument("--grpc-port", type=_port, default=None, help="the data on this port (default: --port + 1)")
+    view.add_argument("--bind", default=None, metavar="ADDRESS",
+                      help="listen on this address only (default 127.0.0.1: this machine; 0.0.0.0: every interface)")
 
     bench = commands.add_parser("bench", help="measure speed ratios in one process")
     bench.add_argument("--json", default=None, help="also write the figures as JSON")
@@ -304,6 +352,11 @@ def _run_config(args, defaults: dict | None = None):
 
 
 def _cmd_run(args) -> int:
+    with contextlib.ExitStack() as serving:  # a web viewer (--web) lives until the command ends
+        return _run(args, serving)
+
+
+def _run(args, serving: contextlib.ExitStack) -> int:
     from duckiesim import paths
     from duckiesim.runner import prepare, run_setup
     from duckiesim.viz import RerunViz
@@ -313,6 +366,11 @@ def _cmd_run(args) -> int:
         paths.check_out_dir(args.out, "--out")
     if args.rrd:
         paths.check_out_file(args.rrd, "--rrd")
+    if args.bag:
+        from duckiesim.bagwriter import check_bag_path
+
+        check_bag_path(args.bag)
+    web = _web_address(args)  # None without --web
     driver = None
     if config.teleop:
         from duckiesim.teleop import KeyboardTeleop
@@ -320,10 +378,12 @@ def _cmd_run(args) -> int:
         driver = KeyboardTeleop()
     try:
         setup = prepare(config, driver)  # every fault found before the recording is opened
-        viz = RerunViz(Path(args.rrd)) if args.rrd else RerunViz(spawn=True) if args.spawn else None
+        server = _web_viewer(web, serving) if web else None
+        viz = (RerunViz(Path(args.rrd) if args.rrd else None, web_url=server.address.sdk_url) if server
+               else RerunViz(Path(args.rrd)) if args.rrd else RerunViz(spawn=True) if args.spawn else None)
         result = run_setup(setup, Path(args.out) if args.out else None, viz,
                            progress=not (args.no_progress or config.teleop), realtime=config.teleop,
-                           overwrite=args.overwrite)
+                           overwrite=args.overwrite, bag=Path(args.bag) if args.bag else None)
     finally:
         if driver is not None:
             driver.close()
@@ -332,7 +392,33 @@ def _cmd_run(args) -> int:
         where = f"; the files of the part that ran are in {result.out}" if result.out else ""
         print(f"duckiesim: interrupted at {result.metrics['sim_seconds']:.2f} s simulated{where}", file=sys.stderr)
         return interrupts.exit_status()
+    if server is not None:
+        from duckiesim.webview import serve_after_run
+
+        serve_after_run(server)  # until Ctrl-C: the run is whole, so its status stays 0
     return 0
+
+
+def _web_address(args):
+    """``run --web``'s address, checked (and its ports free) before any work; None without --web."""
+    if args.web is None:
+        return None
+    if args.spawn:
+        raise DuckiesimError("run: --web and --spawn: choose one viewer")
+    from duckiesim.webview import parse_web_option, web_address
+
+    bind, port = parse_web_option(args.web) if args.web else (None, None)
+    return web_address(bind, port, None, "run", ("--web", "--web", "--web"))
+
+
+def _web_viewer(address, serving: contextlib.ExitStack):
+    from duckiesim.webview import WebViewer
+
+    viewer = serving.enter_context(WebViewer(address))  # listening when it returns
+    print(viewer.url, flush=True)  # the one line on standard output: what to open
+    print(f"duckiesim: open {viewer.url} in a browser to watch the run (the page on port {address.port}, its data on "
+          f"{address.grpc_port})", file=sys.stderr, flush=True)
+    return viewer
 
 
 def _print_summary(result) -> None:
@@ -376,6 +462,10 @@ def _cmd_map(args) -> int:
 
     config = _run_config(args, MAP_DEFAULTS)
     paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml"), "--out")
+    if args.bag:
+        from duckiesim.bagwriter import check_bag_path
+
+        check_bag_path(args.bag)
     driver = None
     if config.teleop:
         from duckiesim.teleop import KeyboardTeleop
@@ -389,7 +479,7 @@ def _cmd_map(args) -> int:
         raise
     try:
         figures = build_map(config, Path(args.out), progress=not (args.no_progress or config.teleop), driver=driver,
-                            realtime=config.teleop)
+                            realtime=config.teleop, bag=Path(args.bag) if args.bag else None)
     finally:
         if driver is not None:
             driver.close()
@@ -405,7 +495,7 @@ def _cmd_map_log(args) -> int:
     from duckiesim import paths
     from duckiesim.logmap import LogMapOptions, build_log_map, log_mapping_defaults
 
-    for name in LOG_MAP_REFUSES:
+    for name in (*LOG_MAP_REFUSES, "bag"):
         if getattr(args, name, None) is not None:
             raise DuckiesimError(f"map: --{name} applies to a world's map, not to a log's (--log)")
     if args.poses in ("slam", "truth"):
@@ -474,6 +564,10 @@ def _cmd_replay(args) -> int:
         paths.check_out_dir(args.out, "--out")
     if args.rrd:
         paths.check_out_file(args.rrd, "--rrd")
+    if args.bag:
+        from duckiesim.bagwriter import check_bag_path
+
+        check_bag_path(args.bag)
     setup = prepare_replay(config, options)
     viz = None
     if args.rrd:
@@ -481,7 +575,7 @@ def _cmd_replay(args) -> int:
 
         viz = RerunViz(Path(args.rrd))
     result = run_replay(setup, Path(args.out) if args.out else None, viz, progress=not args.no_progress,
-                        overwrite=args.overwrite)
+                        overwrite=args.overwrite, bag=Path(args.bag) if args.bag else None)
     metrics = result.metrics
     parts = [f"{metrics['scans']} scans ({metrics['log_seconds']:.1f} s of log) in {metrics['wall_seconds']:.1f} s "
              f"({metrics['realtime_factor'] or 0:.0f}x realtime)"]
@@ -505,7 +599,7 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_experiment(args) -> int:
-    from duckiesim.experiments import known_scenarios, load_scenario, run_scenario
+    from duckiesim.experiments import known_scenarios, load_scenario, run_scenarios
 
     known = known_scenarios()
     if args.list:
@@ -523,15 +617,36 @@ def _cmd_experiment(args) -> int:
     for scenario in scenarios:  # ... and every run of every scenario built as it would start
         check_scenario(scenario, out)
     out = Path(args.out)
-    for scenario in scenarios:
-        summary, interrupted = run_scenario(scenario, out, progress=not args.no_progress)
+    results, figures = run_scenarios(scenarios, out, progress=not args.no_progress, workers=args.workers,
+                                     ray_address=args.ray, fresh=args.fresh)
+    for scenario, (summary, _) in zip(scenarios, results):
         print(f"{scenario.name}: {len(summary['runs'])} of {len(scenario.runs)} runs; summary in "
               f"{out / scenario.name / 'summary.md'}", file=sys.stderr)
-        if interrupted:
-            print(f"duckiesim: interrupted; the finished runs' files are whole in {out / scenario.name}",
-                  file=sys.stderr)
-            return interrupts.exit_status()
+    resumed = f", {figures['resumed']} kept from before" if figures["resumed"] else ""
+    print(f"duckiesim: {figures['runs']} run{'' if figures['runs'] == 1 else 's'}{resumed} in {figures['wall_seconds']:.1f} s ({figures['executor']})",
+          file=sys.stderr)
+    if figures["interrupted"]:
+        print(f"duckiesim: interrupted; the finished runs' files are whole in {out}", file=sys.stderr)
+        return interrupts.exit_status()
     return 0
+
+
+def _cmd_view(args) -> int:
+    from duckiesim import webview
+
+    recording = webview.find_recording(args.source)
+    address = webview.web_address(args.bind, args.port, args.grpc_port, "view")
+
+    def announce(viewer):
+        print(viewer.url, flush=True)  # the one line on standard output: what to open
+        print(f"duckiesim: serving {recording} at {viewer.url} (the page on port {address.port}, its data on "
+              f"{address.grpc_port}); Ctrl-C stops", file=sys.stderr, flush=True)
+
+    try:
+        webview.serve(recording, address, announce)
+    except KeyboardInterrupt:
+        print("duckiesim: stopped serving", file=sys.stderr)
+    return interrupts.exit_status()
 
 
 def _cmd_bench(args) -> int:
@@ -554,7 +669,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.verbose:
             logging.getLogger("duckiesim").setLevel(logging.INFO)
         handler = {"urdf": _cmd_urdf, "robots": _cmd_robots, "run": _cmd_run, "map": _cmd_map, "replay": _cmd_replay,
-                   "experiment": _cmd_experiment, "bench": _cmd_bench}[args.command]
+                   "experiment": _cmd_experiment, "bench": _cmd_bench, "view": _cmd_view}[args.command]
         return handler(args)
     except DuckiesimError as error:
         print(f"duckiesim: error: {error}", file=sys.stderr)

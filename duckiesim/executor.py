@@ -32,6 +32,7 @@ MAP_MARKER_SUFFIX = ".experiment.json"
 SINGLE_THREADED = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                                           "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")}
 TASKS_PER_WORKER = 200  # then a fresh process: memory a long sweep's runs leave behind does not pile up
+RAY_CONNECT_TIMEOUT_S = 5.0
 IN_FLIGHT_PER_WORKER = 2  # tasks handed out ahead: the parent's memory stays flat over any number of runs
 
 
@@ -207,6 +208,9 @@ class Executor:
 
     description = ""
 
+    def start(self) -> None:
+        """Before the first task: what can fail on the user's input (a cluster that does not answer)."""
+
     def run(self, tasks: list[Task], done: Callable[[int, Outcome], None]) -> bool:
         raise NotImplementedError
 
@@ -339,7 +343,7 @@ class RayCluster(Executor):
         self.address = address
         self.description = f"Ray cluster at {address}" if address else "Ray (local, or RAY_ADDRESS)"
 
-    def run(self, tasks, done):
+    def start(self):
         from duckiesim.errors import ConfigError
 
         try:
@@ -347,12 +351,18 @@ class RayCluster(Executor):
         except ImportError:
             raise ConfigError("--ray: the ray package is not installed (pip install 'duckiesim[ray]')") from None
         if not ray.is_initialized():
+            _check_reachable(self.address)
             try:
                 ray.init(address=self.address, runtime_env={"env_vars": dict(SINGLE_THREADED)},
                          log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as error:
                 raise ConfigError(f"--ray {self.address or ''}: cannot reach a Ray cluster ({error})".replace(
                     "\n", " ")) from None
+
+    def run(self, tasks, done):
+        import ray
+
+        self.start()
         remote = ray.remote(num_cpus=1, max_retries=0)(_on_ray_node)
         capacity = max(1, int(ray.cluster_resources().get("CPU", 1)))
         pending = iter(range(len(tasks)))
@@ -383,6 +393,24 @@ class RayCluster(Executor):
         return interrupted
 
 
+def _check_reachable(address: str | None) -> None:
+    """A head that does not answer is said at once (ray.init would retry for minutes)."""
+    import socket
+
+    from duckiesim.errors import ConfigError
+
+    if not address or address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--ray {address}: not HOST:PORT (the head's address, as ray start printed it)")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as error:
+        raise ConfigError(f"--ray {address}: cannot reach a Ray cluster ({error.strerror or error})") from None
+
+
 def _attachments(task: Task) -> dict[str, bytes]:
     """A replay's map built by this experiment: its files go along (the node may not share --out)."""
     if task.kind != "replay" or task.config.map is None:
@@ -399,6 +427,7 @@ def _on_ray_node(task: Task, attachments: dict[str, bytes]) -> tuple[Outcome, di
     with tempfile.TemporaryDirectory(prefix="duckiesim-ray-") as scratch:
         scratch = Path(scratch)
         local = scratch / "task" / task.folder.name
+        driver_map = task.config.map if task.config is not None else None
         if attachments:
             maps = scratch / "maps"
             maps.mkdir()
@@ -408,6 +437,11 @@ def _on_ray_node(task: Task, attachments: dict[str, bytes]) -> tuple[Outcome, di
             task = dataclasses.replace(task, config=config)
         original = task.folder
         outcome = _execute(dataclasses.replace(task, folder=local))
+        if attachments and (local / "config.yaml").exists():  # it names the map where the driver has it
+            import yaml
+
+            resolved = yaml.safe_load((local / "config.yaml").read_text())
+            outputs.write_yaml(local / "config.yaml", {**resolved, "map": driver_map})
         root = local.parent if task.kind == "map" else local
         prefix = local.name if task.kind == "map" else ""
         files = {str(path.relative_to(root)): path.read_bytes() for path in sorted(root.rglob("*"))

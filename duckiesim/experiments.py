@@ -605,6 +605,7 @@ def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, w
     from duckiesim.executor import finished, make_executor, rss_mb
 
     executor = make_executor(workers, ray_address)
+    executor.start()
     started, rss_start = time.perf_counter(), rss_mb()
     figures = {"executor": executor.description, "runs": 0, "resumed": 0, "task_seconds": 0.0}
     interrupted = False
@@ -684,6 +685,7 @@ def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, w
         if scenario.log_maps:
             summary["maps"] = maps[number]
         summary["interrupted"] = interrupted and len(rows) < len(scenario.runs)
+        summary["execution"] = figures  # of the whole command (every scenario it ran)
         write_summary(scenario, summary, folders[number])
         results.append((summary, summary["interrupted"]))
     return results, figures

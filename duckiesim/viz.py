@@ -1,7 +1,8 @@
 """Visualization behind one interface; every ``rr.log`` call of duckiesim lives in this module.
 
-``NullViz`` does nothing (headless runs); ``RerunViz`` writes a rerun recording (``--rrd``) or
-streams to a spawned viewer (``--spawn``). What it draws of the localizer comes from the
+``NullViz`` does nothing (headless runs); ``RerunViz`` writes a rerun recording (``--rrd``),
+streams to a spawned viewer (``--spawn``) or to a served web viewer (``--web``, ``webview``), or
+writes and streams at once. What it draws of the localizer comes from the
 localizer's ``drawables()`` (``localization.base.Drawables``) and its ``Estimate``; the truth
 comes from the simulator's ``SensorFrame``. Static data (the world's obstacles, the map points)
 is logged once; each scan logs the poses, paths, scan points (inliers marked), particles,
@@ -101,13 +102,21 @@ def _closed(points_xy: np.ndarray) -> np.ndarray:
 class RerunViz:
     draws_localizer = True
 
-    def __init__(self, rrd_path: Path | None = None, spawn: bool = False, application_id: str = "duckiesim"):
+    def __init__(self, rrd_path: Path | None = None, spawn: bool = False, application_id: str = "duckiesim",
+                 web_url: str | None = None):
+        """``web_url``: a served web viewer's data server (``webview.WebAddress.data_url``) to stream to,
+        beside the file ``rrd_path`` if both are given."""
         import rerun as rr
 
         self.rr = rr
         self.stream = rr.RecordingStream(application_id)
         if rrd_path is not None:
             Path(rrd_path).parent.mkdir(parents=True, exist_ok=True)
+        if rrd_path is not None and web_url is not None:
+            self.stream.set_sinks(rr.FileSink(str(rrd_path)), rr.GrpcSink(web_url))
+        elif web_url is not None:
+            self.stream.connect_grpc(web_url)
+        elif rrd_path is not None:
             self.stream.save(str(rrd_path))
         elif spawn:
             self._spawn_viewer()
