@@ -45,6 +45,7 @@ class Task:
     log_map: object = None  # experiments.LogMap (map)
     isolate: bool = False  # a fresh process of its own (its peak memory is its own)
     digest: str = ""
+    cost: float = 0.0  # a guess of its work (simulated or logged seconds): the longest start first
 
 
 @dataclass
@@ -266,8 +267,8 @@ class Processes(Executor):
         self.description = f"{workers} worker processes"
 
     def run(self, tasks, done):
-        shared = [index for index, task in enumerate(tasks) if not task.isolate]
-        isolated = [index for index, task in enumerate(tasks) if task.isolate]
+        shared = longest_first(tasks, [index for index, task in enumerate(tasks) if not task.isolate])
+        isolated = longest_first(tasks, [index for index, task in enumerate(tasks) if task.isolate])
         for indices, per_child in ((shared, TASKS_PER_WORKER), (isolated, 1)):
             if indices and self._run_pool(tasks, indices, per_child, done):
                 return True
@@ -324,6 +325,12 @@ class Processes(Executor):
                     done(index, future.result())
 
 
+def longest_first(tasks: list[Task], indices: list[int]) -> list[int]:
+    """The order that ends soonest on several workers, roughly: a long replay started last would
+    run alone at the end (longest processing time first; ties keep the scenario's order)."""
+    return sorted(indices, key=lambda index: -tasks[index].cost)
+
+
 def _take(iterator: Iterable[int], count: int) -> list[int]:
     chosen = []
     for index in iterator:
@@ -365,7 +372,7 @@ class RayCluster(Executor):
         self.start()
         remote = ray.remote(num_cpus=1, max_retries=0)(_on_ray_node)
         capacity = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        pending = iter(range(len(tasks)))
+        pending = iter(longest_first(tasks, list(range(len(tasks)))))
         in_flight: dict = {}
         interrupted = False
         try:

@@ -567,6 +567,9 @@ def map_entry(prefix: Path, figures: dict) -> dict:
     return entry
 
 
+LOG_SCANS_GUESS = 13_631  # a whole log's scans, not counted before its replay (the Intel log's)
+
+
 def _map_tasks(scenario: Scenario, folder: Path) -> list:
     from duckiesim.executor import Task, digest
 
@@ -583,8 +586,12 @@ def _run_task(scenario: Scenario, item: Run, folder: Path, maps: dict, map_diges
         config = dataclasses.replace(config, map=maps[item.log_map]["map"])
     kind = "replay" if item.replay is not None else "run"
     replay = configuration.to_dict(item.replay) if item.replay is not None else None
+    if item.replay is not None:  # the log's seconds, roughly: its scans at a typical 10 Hz (the whole Intel log: 1,363 s)
+        cost = (item.replay.first_scans or LOG_SCANS_GUESS) / item.replay.every / 10.0
+    else:
+        cost = config.duration
     return Task(kind, folder / item.variant / f"seed{item.seed}", config, item.replay, isolate=scenario.isolate,
-                digest=digest(kind, configuration.to_dict(config), replay, map_digests.get(item.log_map)))
+                digest=digest(kind, configuration.to_dict(config), replay, map_digests.get(item.log_map)), cost=cost)
 
 
 def run_scenario(scenario: Scenario, out: Path, progress: bool = True, workers: int | None = 1,
