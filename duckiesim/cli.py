@@ -623,6 +623,8 @@ def _cmd_experiment(args) -> int:
         print(f"{scenario.name}: {len(summary['runs'])} of {len(scenario.runs)} runs; summary in "
               f"{out / scenario.name / 'summary.md'}", file=sys.stderr)
     resumed = f", {figures['resumed']} kept from before" if figures["resumed"] else ""
+    if figures["maps"]:
+        resumed += f", {figures['maps']} map{'' if figures['maps'] == 1 else 's'} built from logs"
     print(f"duckiesim: {figures['runs']} run{'' if figures['runs'] == 1 else 's'}{resumed} in {figures['wall_seconds']:.1f} s ({figures['executor']})",
           file=sys.stderr)
     if figures["interrupted"]:

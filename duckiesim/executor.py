@@ -5,10 +5,11 @@ Every run is a ``Task``: a simulated run, a replay of a log, or a map built from
 folder its files go to. Each executes single-threaded (BLAS and OpenMP pinned to one thread, as
 kiss-icp already is), so a run's files are the same bytes wherever it ran. A task whose files are
 whole is marked by ``experiment.json`` beside them (``PREFIX.experiment.json`` for a map), written
-last, holding the digest of everything that decides its result; a rerun with the same digest skips
-it (``--fresh`` redoes it). Ctrl-C or SIGTERM: runs not started are dropped, the running ones are
-told to stop at their next scan (their partial files are whole and marked interrupted, never
-skipped by a rerun), and the finished ones are kept.
+last, holding the digest of what decides its result (its settings and duckiesim's source, not the
+contents of the data files it names); a rerun with the same digest skips it (``--fresh`` redoes
+it). Ctrl-C or SIGTERM: runs not started are dropped, the running ones are told to stop at their
+next scan (their partial files are whole and marked interrupted, never skipped by a rerun), and
+the finished ones are kept.
 """
 
 from __future__ import annotations
@@ -64,10 +65,26 @@ def available_cores() -> int:
 
 
 def digest(*parts) -> str:
-    from duckiesim import __version__
-
-    text = json.dumps([__version__, *parts], sort_keys=True, default=str)
+    """What decides a task's result: its settings and the code that runs them (a changed
+    duckiesim, an edited checkout too, runs it again)."""
+    text = json.dumps([code_digest(), *parts], sort_keys=True, default=str)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+_code = {}
+
+
+def code_digest() -> str:
+    """The version and every source file of the package, hashed once per process."""
+    if "digest" not in _code:
+        from duckiesim import __version__
+
+        package = Path(__file__).resolve().parent
+        hasher = hashlib.sha256(__version__.encode())
+        for path in sorted(package.rglob("*.py")):
+            hasher.update(str(path.relative_to(package)).encode() + b"\0" + path.read_bytes())
+        _code["digest"] = hasher.hexdigest()
+    return _code["digest"]
 
 
 def marker_path(task: Task) -> Path:

@@ -614,10 +614,10 @@ def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, w
     executor = make_executor(workers, ray_address)
     executor.start()
     started, rss_start = time.perf_counter(), rss_mb()
-    figures = {"executor": executor.description, "runs": 0, "resumed": 0, "task_seconds": 0.0}
+    figures = {"executor": executor.description, "runs": 0, "maps": 0, "resumed": 0, "task_seconds": 0.0}
     interrupted = False
 
-    def execute(tasks, done, bar) -> bool:
+    def execute(tasks, done, bar, counted: str) -> bool:
         """Resumed tasks first (no work), the others through the executor."""
         todo = []
         for index, task in enumerate(tasks):
@@ -631,7 +631,7 @@ def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, w
 
         def one(position, outcome):
             figures["task_seconds"] += outcome.seconds
-            figures["runs"] += not outcome.interrupted
+            figures[counted] += not outcome.interrupted
             done(todo[position], outcome)
             bar.update(not outcome.interrupted)
             bar.set_postfix_str(f"rss {rss_mb():.0f} MB", refresh=False)
@@ -651,7 +651,7 @@ def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, w
                 map_digests[number][task.log_map.name] = task.digest
 
         with tqdm(total=len(map_tasks), unit="map", disable=not progress, desc="maps from logs") as bar:
-            interrupted = execute([task for _, task in map_tasks], map_done, bar)
+            interrupted = execute([task for _, task in map_tasks], map_done, bar, "maps")
     runs = [(number, item) for number, scenario in enumerate(scenarios) for item in scenario.runs]
     outcomes: dict[int, object] = {}
     if not interrupted:
@@ -664,13 +664,13 @@ def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, w
 
         with tqdm(total=len(run_tasks), unit="run", disable=not progress,
                   desc=scenarios[0].name if len(scenarios) == 1 else "experiments") as bar:
-            interrupted = execute(run_tasks, run_done, bar)
+            interrupted = execute(run_tasks, run_done, bar, "runs")
     wall = time.perf_counter() - started
-    count = max(1, figures["runs"])
+    count = max(1, figures["runs"] + figures["maps"])
     parallel = getattr(executor, "workers", 1)
     figures.update({"interrupted": interrupted, "wall_seconds": wall, "parent_rss_mb_start": rss_start, "parent_rss_mb_end": rss_mb(),
                     "overhead_seconds_per_run": max(0.0, wall * parallel - figures["task_seconds"]) / count
-                    if figures["runs"] else None, "workers": parallel})
+                    if figures["runs"] + figures["maps"] else None, "workers": parallel})
     results = []
     for number, scenario in enumerate(scenarios):
         rows = []

@@ -202,29 +202,32 @@ def write_sweep_plot(path: Path, summary: dict) -> None:
                                 dpi=100, squeeze=False)
     for column, key in enumerate(keys):
         values = list(dict.fromkeys(_hashable(row["sweep"][key]) for row in rows))
-        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        numeric = all(_number(v) is not None for v in values)  # "0.01" too: robot_args are text
         if numeric:
-            values.sort()
+            values.sort(key=_number)
         for row_index, metric in enumerate(metrics):
             axis = axes[row_index][column]
             for number, variant in enumerate(variants):
                 chosen = [row for row in rows if row["base_variant"] == variant]
-                if sweep["mode"] == "random" and numeric:  # every sample a point: no two share a value
-                    xs = [row["sweep"][key] for row in chosen if isinstance(row.get(metric), (int, float))]
+                if numeric and len(values) > MAX_POOLED_VALUES:  # random draws: every run a point
+                    xs = [_number(row["sweep"][key]) for row in chosen if isinstance(row.get(metric), (int, float))]
                     ys = [row[metric] for row in chosen if isinstance(row.get(metric), (int, float))]
                     axis.plot(xs, ys, "o", ms=4, alpha=0.7, label=variant)
                     continue
                 stats = [mean_std_ci95(row.get(metric) for row in chosen if _hashable(row["sweep"][key]) == value)
                          for value in values]
                 offset = (number - (len(variants) - 1) / 2) * 0.08
-                xs = (values if numeric else np.arange(len(values)) + offset)
+                xs = ([_number(v) for v in values] if numeric else np.arange(len(values)) + offset)
                 kept = [(x, s) for x, s in zip(xs, stats) if s["mean"] is not None]
                 if not kept:
                     continue
                 axis.errorbar([x for x, _ in kept], [s["mean"] for _, s in kept],
                               yerr=[s["ci95"] or 0.0 for _, s in kept], marker="o", ms=4, capsize=3, label=variant)
             if not numeric:
-                axis.set_xticks(np.arange(len(values)), [str(v) for v in values], rotation=20)
+                axis.set_xticks(np.arange(len(values)), [_label(v) for v in values], rotation=20)
+            elif min(_number(v) for v in values) > 0 and max(_number(v) for v in values) > 30 * min(
+                    _number(v) for v in values):
+                axis.set_xscale("log")  # values over decades (a log_uniform draw, a 0.001-0.1 grid)
             axis.set_xlabel(key)
             axis.set_ylabel(metric)
             axis.grid(alpha=0.3)
@@ -234,5 +237,28 @@ def write_sweep_plot(path: Path, summary: dict) -> None:
     _save(figure, path)
 
 
+MAX_POOLED_VALUES = 12  # more distinct values of a key (random draws) are drawn run by run
+
+
+def _label(value) -> str:
+    if isinstance(value, tuple):
+        return "+".join(str(v) for v in value) or "(none)"
+    return str(value)
+
+
 def _hashable(value):
     return tuple(value) if isinstance(value, list) else value
+
+
+def _number(value) -> float | None:
+    """A swept value as a number if it is one (or text that reads as one), else None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    return None
