@@ -495,7 +495,7 @@ def _cmd_map_log(args) -> int:
     from duckiesim import paths
     from duckiesim.logmap import LogMapOptions, build_log_map, log_mapping_defaults
 
-    for name in (*LOG_MAP_REFUSES, "bag"):
+    for name in LOG_MAP_REFUSES:
         if getattr(args, name, None) is not None:
             raise DuckiesimError(f"map: --{name} applies to a world's map, not to a log's (--log)")
     if args.poses in ("slam", "truth"):
@@ -517,7 +517,12 @@ def _cmd_map_log(args) -> int:
         "log_options": topics, **{key: getattr(args, key) for key in ("first_scans", "every")
                                   if getattr(args, key) is not None}}, "map --log")
     prefix = paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml"), "--out")
-    figures = build_log_map(options, mapping, prefix, progress=not args.no_progress)
+    if args.bag:
+        from duckiesim.bagwriter import check_bag_path
+
+        check_bag_path(args.bag)
+    figures = build_log_map(options, mapping, prefix, progress=not args.no_progress,
+                            bag=Path(args.bag) if args.bag else None)
     spread = figures["surface_points_stddev_m"]
     print(f"map {args.out}.pgm/.yaml from {figures['scans_used']} of {figures['scans_considered']} scans "
           f"({figures['scans_without_pose']} without a pose, {figures['scans_left_out']} left out by --scans); "

@@ -126,9 +126,11 @@ def surface_spread(grid: OccupancyGrid, hits_map: np.ndarray, laser_noise_stddev
 
 
 def build_log_map(options: LogMapOptions, mapping: MappingConfig, prefix: Path | None,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, bag: Path | None = None) -> dict:
     """Read the log (and the reference), check what they give (a reference that covers none of the
-    scans is an error, before any file), build the grid and write PREFIX.*; returns the figures."""
+    scans is an error, before any file), build the grid and write PREFIX.*; returns the figures.
+    ``bag``: a ROS 2 bag of the scans the map took (bagwriter), at the poses that placed them
+    (``/estimate``, covariance 0), with the map built (``/map``), written once the map is whole."""
     from tqdm import tqdm
 
     from duckiesim.logs import open_log
@@ -228,6 +230,8 @@ def build_log_map(options: LogMapOptions, mapping: MappingConfig, prefix: Path |
             from duckiesim.relations import load_relations, relation_errors
 
             figures["relations"] = relation_errors(stamps, used_poses, load_relations(options.relations)).summary()
+        if bag is not None:
+            _write_bag(bag, log, sensor, np.array(used_scans), used_poses, grid)
         if prefix is not None:
             prefix = Path(prefix)
             save_map(grid, prefix)
@@ -238,6 +242,27 @@ def build_log_map(options: LogMapOptions, mapping: MappingConfig, prefix: Path |
         if prefix is not None:
             outputs.write_json(prefix.with_name(prefix.name + ".json"), figures)  # last: it says whether all is there
     return figures
+
+
+def _write_bag(path: Path, log, sensor, scans: np.ndarray, map_T_base: np.ndarray, grid) -> None:
+    """The map's scans in stamp order (a reference may be matched out of order), then the map."""
+    from duckiesim import bagwriter
+    from duckiesim.config import RunConfig
+
+    order = np.argsort(log.stamps[scans], kind="stable")
+    recorder = bagwriter.BagRecorder(path, RunConfig().bag, bagwriter.LaserFields.of_sensor(sensor),
+                                     bagwriter.planar_matrix4(sensor.base_T_laser), "laser",
+                                     start_stamp=float(log.stamps[scans[order[0]]]))
+    try:
+        for index in order:
+            scan = scans[index]
+            recorder.record(float(log.stamps[scan]), log.ranges[scan], log.odom_T_base[scan],
+                            estimate=map_T_base[index], covariance=np.zeros((3, 3)))
+        recorder.write_map(grid, float(log.stamps[scans[order[-1]]]))
+    except BaseException:
+        recorder.abort()
+        raise
+    recorder.close()
 
 
 def _integrate(mapper: OccupancyMapper, config: MappingConfig, sensor, ranges: np.ndarray, map_T_base, hits: list):

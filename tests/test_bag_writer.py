@@ -340,3 +340,39 @@ def test_the_bag_is_a_pure_consumer_of_the_run(recorded, tmp_path):
                  "--out", str(again)]) == 0
     for name in ("estimate.npz", "scans.npz", "groundtruth.tum", "odometry.tum", "config.yaml"):
         assert (again / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_a_map_from_a_log_writes_its_scans_poses_and_map(tmp_path):
+    """map --log --bag: the scans the map took, in the log's stamps, at the poses that placed them
+    (PREFIX.tum), and the map built (PREFIX.yaml); the log's own ranges, bit for bit."""
+    import itertools
+    import lzma
+
+    from duckiesim import tum
+    from duckiesim.logs import open_log
+    from duckiesim.maps import load_map
+
+    source = ROOT / "data" / "intel" / "intel.gfs.log.xz"
+    if not source.is_file():
+        pytest.skip("no checkout with data/intel")
+    head = tmp_path / "intel.gfs.log"
+    with lzma.open(source, "rt", encoding="latin-1") as log, open(head, "w") as target:
+        target.writelines(itertools.islice(log, 2000))
+    prefix, bag = tmp_path / "maps" / "m", tmp_path / "map_bag"
+    assert main(["map", "--log", str(head), "--poses", str(head), "--scans", "even", "--no-progress",
+                 "--out", str(prefix), "--bag", str(bag)]) == 0
+    messages, durability, _ = _messages(bag)
+    stamps, poses = tum.read_tum(prefix.with_name("m.tum"))
+    assert len(messages["/scan"]) == len(messages["/estimate"]) == len(poses) > 20 and "/ground_truth" not in messages
+    assert np.array_equal([_ns(m.header) for _, m in messages["/estimate"]], np.round(stamps * 1e9))
+    np.testing.assert_allclose([_planar(m.pose.pose) for _, m in messages["/estimate"]], poses, atol=2e-9)
+    log = open_log(str(head))
+    by_stamp = {round(float(s) * 1e9): index for index, s in enumerate(log.stamps)}
+    for stamp, scan in messages["/scan"]:
+        assert np.array_equal(scan.ranges, log.ranges[by_stamp[stamp]].astype(np.float32))
+    (_, grid_message), = messages["/map"]
+    grid = load_map(prefix.with_name("m.yaml"))
+    assert np.array_equal(grid_message.data.reshape(grid.height, grid.width), grid.occupancy)
+    assert durability["/map"] == "TRANSIENT_LOCAL"
+    assert main(["map", "--log", str(head), "--no-progress", "--out", str(tmp_path / "again"),
+                 "--bag", str(bag)]) == 2  # an existing bag is never overwritten
