@@ -392,6 +392,25 @@ def bench_worlds(quick: bool) -> dict:
     return figures
 
 
+SCAN_COST_QUICK_GEOMS = (250, 2800)  # --quick: two buildings, walls as map worlds build them (bodies)
+
+
+def bench_scan_cost(quick: bool) -> tuple[dict, str]:
+    """Scan time against the world's geom count (synthetic buildings made from maps, beside the
+    default world, interleaved in this process): the figures and the table (laser_cost)."""
+    from duckiesim.laser_cost import GEOM_COUNTS, scan_cost_table
+
+    table = scan_cost_table(SCAN_COST_QUICK_GEOMS if quick else GEOM_COUNTS,
+                            ("bodies",) if quick else ("bodies", "boxes"), quick=quick)
+    figures = {"scan_cost_default_geoms": table["default"]["geoms"], "scan_cost_default_us": table["default"]["scan_us"]}
+    for row in table["rows"]:
+        name = f"scan_cost_{row['geoms']}_geoms_{row['walls']}"
+        figures[f"{name}_us"] = row["scan_us"]
+        figures[f"{name}_vs_default"] = row["vs_default"]
+        figures[f"{name}_max_range_error_m"] = row["max_range_error_m"]
+    return figures, table["markdown"]
+
+
 def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures = {}
     figures.update(bench_laser(quick))
@@ -406,9 +425,12 @@ def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures.update(bench_replay(quick, figures))
     figures.update(bench_mapping(quick))
     figures.update(bench_global_search(quick))
+    scan_cost, table = bench_scan_cost(quick)
+    figures.update(scan_cost)
     width = max(32, *(len(name) for name in figures))
     for name, value in figures.items():
         print(f"{name:{width}s} {value:12.3f}" if isinstance(value, float) else f"{name:{width}s} {value!s:>12}")
+    print(f"\nScan time against the world's geoms (720 beams, same process, interleaved):\n\n{table}")
     if json_path is not None:
         outputs.write_json(json_path, figures)
     return figures

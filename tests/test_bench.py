@@ -25,6 +25,11 @@ def test_bench_writes_all_figures(tmp_path, capsys):
     assert figures["beams"] == 720
     out = capsys.readouterr().out
     assert "laser_vs_raw_ratio" in out
+    # the table of scan time against geoms: every building's scans exact, each costlier than the default's
+    assert "| geoms (as boxes) |" in out and "| 2,800 |" in out
+    for geoms in (250, 2800):
+        assert figures[f"scan_cost_{geoms}_geoms_bodies_max_range_error_m"] < 1e-3
+        assert figures[f"scan_cost_{geoms}_geoms_bodies_us"] > figures["scan_cost_default_us"] > 0
 
     # the per-scan budget of ekf-icp, stage by stage, adding up to its total; every scan corrected
     stages = [f"stage_{stage}_us_per_scan" for stage in
