@@ -178,12 +178,30 @@ def _status_mb(field: str) -> float:
 _stopping = {"event": None}  # in a worker: set by the parent when the experiment stops
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 def _worker_start(stopping=None) -> None:
-    """A worker ignores signals between tasks (it is told to stop by its parent, not killed)."""
+    """A worker ignores signals between tasks (it is told to stop by its parent, not killed). It
+    was started with them blocked (``_spawning``): one sent while it started is dropped here."""
     if stopping is not None:
         _stopping["event"] = stopping
-    for number in (signal.SIGINT, signal.SIGTERM):
+    for number in STOP_SIGNALS:
         signal.signal(number, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+@contextlib.contextmanager
+def _spawning():
+    """Ctrl-C and SIGTERM held back while worker processes may start: a child inherits the blocked
+    mask through exec, so a signal in its first second (importing numpy, before it can ignore
+    signals) cannot kill it with a traceback. Threads started meanwhile (the pool's manager, which
+    starts replacement workers) keep the mask; this thread gets a held-back signal on leaving."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _in_worker(task: Task) -> Outcome:
@@ -259,7 +277,8 @@ def _one_in_a_child(task: Task) -> Outcome:
 
     with _single_threaded_children(), ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start) as pool:
-        future = pool.submit(_in_worker, task)
+        with _spawning():
+            future = pool.submit(_in_worker, task)
         try:
             return future.result()
         except KeyboardInterrupt:
@@ -305,8 +324,9 @@ class Processes(Executor):
                                        initializer=_worker_start, initargs=(stopping,), max_tasks_per_child=per_child)
             try:
                 try:
-                    for index in _take(pending, self.workers * IN_FLIGHT_PER_WORKER):
-                        in_flight[pool.submit(_in_worker, tasks[index])] = index
+                    with _spawning():
+                        for index in _take(pending, self.workers * IN_FLIGHT_PER_WORKER):
+                            in_flight[pool.submit(_in_worker, tasks[index])] = index
                     while in_flight:
                         finished_now, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                         for future in finished_now:
@@ -316,8 +336,9 @@ class Processes(Executor):
                             interrupted = interrupted or outcome.interrupted
                         if interrupted:
                             break
-                        for index in _take(pending, len(finished_now)):
-                            in_flight[pool.submit(_in_worker, tasks[index])] = index
+                        with _spawning():
+                            for index in _take(pending, len(finished_now)):
+                                in_flight[pool.submit(_in_worker, tasks[index])] = index
                 except KeyboardInterrupt:
                     interrupted = True
                 if interrupted:

@@ -105,7 +105,27 @@ def _children(pid: int) -> list[int]:
     return found
 
 
-@pytest.mark.parametrize("number, delay", [(signal.SIGINT, 7.0), (signal.SIGTERM, 9.5), (signal.SIGINT, 2.0)])
+def _wait_for_workers(pid: int, timeout: float = 60.0) -> None:
+    """Until a worker process of the pool (multiprocessing's spawn) has started."""
+    def workers():
+        found = []
+        for child in _children(pid):
+            try:
+                found += [child] if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes() else []
+            except OSError:
+                pass
+        return found
+
+    end = time.monotonic() + timeout
+    while not workers() and time.monotonic() < end:
+        time.sleep(0.01)
+
+
+# delays from the experiment's start, or (None) 0.2 s after its first worker process appeared: while
+# the workers are still importing, before they can ignore a signal (a worker killed there once
+# broke the pool with a traceback)
+@pytest.mark.parametrize("number, delay", [(signal.SIGINT, 7.0), (signal.SIGTERM, 9.5), (signal.SIGINT, None),
+                                           (signal.SIGTERM, None)])
 def test_a_signal_keeps_the_finished_runs_and_leaves_no_worker_behind(tmp_path, number, delay):
     path = tmp_path / "grid.yaml"
     path.write_text(SCENARIO.replace("duration: 3.0", "duration: 12.0"))
@@ -113,7 +133,11 @@ def test_a_signal_keeps_the_finished_runs_and_leaves_no_worker_behind(tmp_path, 
     command = [sys.executable, "-m", "duckiesim.cli", "experiment", str(path), "--out", str(out), "--no-progress",
                "--workers", "2"]
     process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-    time.sleep(delay)
+    if delay is None:
+        _wait_for_workers(process.pid)
+        time.sleep(0.2)
+    else:
+        time.sleep(delay)
     workers = _children(process.pid)
     process.send_signal(number)
     _, stderr = process.communicate(timeout=180)
@@ -148,17 +172,29 @@ def _free_port() -> int:
 
 
 @pytest.fixture
-def ray_cluster(tmp_path_factory):
-    """A real local Ray cluster: a head process started as a user would (``ray start --head``)."""
+def ray_cluster(tmp_path, monkeypatch):
+    """A real local Ray cluster: a head process started as a user would (``ray start --head``),
+    with token authentication (on by default since Ray 2.61): the head and this driver share a
+    token file, as every node of a real cluster does."""
+    import secrets
+
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'duckiesim[ray]')")
     ray_command = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
     assert ray_command, "the ray package is installed but its ray command is not"
     port = _free_port()
     temp = Path("/tmp") / f"ray-test-{os.getpid()}"  # ray's socket paths must stay short
-    environment = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    subprocess.run([ray_command, "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
-                    f"--temp-dir={temp}", "--disable-usage-stats"], check=True, capture_output=True, timeout=180,
-                   env=environment)
+    home = tmp_path / "home"  # the token where every Ray version looks: ~/.ray/auth_token
+    (home / ".ray").mkdir(parents=True)
+    token = home / ".ray" / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    for name, value in (("HOME", str(home)), ("RAY_AUTH_MODE", "token"), ("RAY_AUTH_TOKEN_PATH", str(token)),
+                        ("RAY_USAGE_STATS_ENABLED", "0")):
+        monkeypatch.setenv(name, value)
+    environment = dict(os.environ)
+    started = subprocess.run([ray_command, "start", "--head", f"--port={port}", "--num-cpus=2",
+                              "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats"],
+                             capture_output=True, text=True, timeout=180, env=environment)
+    assert started.returncode == 0, started.stdout[-2000:] + started.stderr[-2000:]
     try:
         yield f"127.0.0.1:{port}"
     finally:
