@@ -251,6 +251,48 @@ def bench_global_search(quick: bool) -> dict:
             "global_search_office_s_max": float(np.max(seconds))}
 
 
+def building_50_by_30_m(seed: int = 0):
+    """A 50 x 30 m building: laser_cost's synthetic one (5 m rooms, doors, furniture) cut to 30 m
+    and closed by a wall there."""
+    import dataclasses
+
+    from duckiesim.laser_cost import synthetic_building
+
+    building = synthetic_building(3000, seed=seed)  # 10 x 10 rooms: 50 m square
+    rows = int(round(30.0 / building.resolution))
+    occupancy = np.array(building.occupancy[:rows + 3])
+    occupancy[-3:, :] = occupancy.max()
+    return dataclasses.replace(building, occupancy=occupancy)
+
+
+def bench_global_search_building(quick: bool) -> dict:
+    """Wall time of one global search on a 50 x 30 m building map (the issue's size), from
+    720-beam scans at random free poses. Its rooms are alike, so some searches find a twin room:
+    the time is the figure, and the share found (within 0.1 m) is said beside it."""
+    from duckiesim.localization.global_search import GlobalSearch
+    from duckiesim.maps import free_spot, raycast_grid
+
+    grid = building_50_by_30_m()
+    search = GlobalSearch(grid)
+    rng = np.random.default_rng(0)
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 720)
+    seconds, found = [], 0
+    count = 5 if quick else 20
+    for _ in range(count):
+        x, y = free_spot(grid, 0.4, near=rng.uniform([2.0, 2.0], [48.0, 28.0]))
+        truth = np.array([x, y, rng.uniform(-np.pi, np.pi)])
+        ranges = raycast_grid(grid, truth, angles, 30.0, unknown_is_occupied=True) + rng.normal(0.0, 0.01, 720)
+        valid = np.isfinite(ranges)
+        points = np.column_stack([ranges * np.cos(angles), ranges * np.sin(angles)])[valid]
+        began = time.perf_counter()
+        hypotheses = search.search(points)
+        seconds.append(time.perf_counter() - began)
+        found += bool(hypotheses) and float(np.hypot(*(hypotheses[0].map_T_laser[:2] - truth[:2]))) < 0.1
+    return {"global_search_50x30m_s_median": float(np.median(seconds)),
+            "global_search_50x30m_s_max": float(np.max(seconds)),
+            "global_search_50x30m_found_share": found / count}
+
+
 # ekf-icp's per-scan path, stage by stage: (object, method, stage). Each stage is timed exclusive of
 # the stages called inside it, so the stages add up to the whole scan.
 EKF_ICP_STAGES = (
@@ -425,6 +467,7 @@ def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures.update(bench_replay(quick, figures))
     figures.update(bench_mapping(quick))
     figures.update(bench_global_search(quick))
+    figures.update(bench_global_search_building(quick))
     scan_cost, table = bench_scan_cost(quick)
     figures.update(scan_cost)
     width = max(32, *(len(name) for name in figures))

@@ -25,6 +25,7 @@ def test_bench_writes_all_figures(tmp_path, capsys):
     assert figures["beams"] == 720
     out = capsys.readouterr().out
     assert "laser_vs_raw_ratio" in out
+    assert figures["global_search_50x30m_s_median"] > 0 and figures["global_search_50x30m_found_share"] > 0
     # the table of scan time against geoms: every building's scans exact, each costlier than the default's
     assert "| geoms (as boxes) |" in out and "| 2,800 |" in out
     for geoms in (250, 2800):
