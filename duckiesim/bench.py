@@ -226,27 +226,37 @@ def bench_mapping(quick: bool) -> dict:
             "map_front_end_us_per_scan": figures["front_end_us_per_scan"]}
 
 
-def bench_global_search(quick: bool) -> dict:
-    """Wall time of one global search on the office map, from scans at random free poses."""
-    from duckiesim import resources
+def _time_global_search(grid, low_xy, high_xy, count: int) -> tuple[list[float], int]:
+    """``count`` global searches from noisy 720-beam scans at random free poses in the box
+    ``low_xy``-``high_xy``: (seconds each, how many put their best hypothesis within 0.1 m)."""
     from duckiesim.localization.global_search import GlobalSearch
-    from duckiesim.maps import free_spot, load_map, raycast_grid
+    from duckiesim.maps import free_spot, raycast_grid
 
-    grid = load_map(resources.maps_dir() / "office.yaml")
     search = GlobalSearch(grid)
     rng = np.random.default_rng(0)
     angles = np.linspace(-np.pi / 2, np.pi / 2, 720)
-    seconds = []
-    for _ in range(5 if quick else 20):
-        x, y = free_spot(grid, 0.4, near=rng.uniform([-7.5, -5.5], [7.5, 5.5]))
+    seconds, found = [], 0
+    for _ in range(count):
+        x, y = free_spot(grid, 0.4, near=rng.uniform(low_xy, high_xy))
         map_T_laser = np.array([x, y, rng.uniform(-np.pi, np.pi)])
         ranges = raycast_grid(grid, map_T_laser, angles, 30.0, unknown_is_occupied=True)
         ranges = ranges + rng.normal(0.0, 0.01, ranges.shape)
         valid = np.isfinite(ranges)
         points = np.column_stack([ranges * np.cos(angles), ranges * np.sin(angles)])[valid]
         began = time.perf_counter()
-        search.search(points)
+        hypotheses = search.search(points)
         seconds.append(time.perf_counter() - began)
+        found += bool(hypotheses) and float(np.hypot(*(hypotheses[0].map_T_laser[:2] - map_T_laser[:2]))) < 0.1
+    return seconds, found
+
+
+def bench_global_search(quick: bool) -> dict:
+    """Wall time of one global search on the office map, from scans at random free poses."""
+    from duckiesim import resources
+    from duckiesim.maps import load_map
+
+    seconds, _ = _time_global_search(load_map(resources.maps_dir() / "office.yaml"), [-7.5, -5.5], [7.5, 5.5],
+                                     5 if quick else 20)
     return {"global_search_office_s_median": float(np.median(seconds)),
             "global_search_office_s_max": float(np.max(seconds))}
 
@@ -269,25 +279,8 @@ def bench_global_search_building(quick: bool) -> dict:
     """Wall time of one global search on a 50 x 30 m building map (the issue's size), from
     720-beam scans at random free poses. Its rooms are alike, so some searches find a twin room:
     the time is the figure, and the share found (within 0.1 m) is said beside it."""
-    from duckiesim.localization.global_search import GlobalSearch
-    from duckiesim.maps import free_spot, raycast_grid
-
-    grid = building_50_by_30_m()
-    search = GlobalSearch(grid)
-    rng = np.random.default_rng(0)
-    angles = np.linspace(-np.pi / 2, np.pi / 2, 720)
-    seconds, found = [], 0
     count = 5 if quick else 20
-    for _ in range(count):
-        x, y = free_spot(grid, 0.4, near=rng.uniform([2.0, 2.0], [48.0, 28.0]))
-        truth = np.array([x, y, rng.uniform(-np.pi, np.pi)])
-        ranges = raycast_grid(grid, truth, angles, 30.0, unknown_is_occupied=True) + rng.normal(0.0, 0.01, 720)
-        valid = np.isfinite(ranges)
-        points = np.column_stack([ranges * np.cos(angles), ranges * np.sin(angles)])[valid]
-        began = time.perf_counter()
-        hypotheses = search.search(points)
-        seconds.append(time.perf_counter() - began)
-        found += bool(hypotheses) and float(np.hypot(*(hypotheses[0].map_T_laser[:2] - truth[:2]))) < 0.1
+    seconds, found = _time_global_search(building_50_by_30_m(), [2.0, 2.0], [48.0, 28.0], count)
     return {"global_search_50x30m_s_median": float(np.median(seconds)),
             "global_search_50x30m_s_max": float(np.max(seconds)),
             "global_search_50x30m_found_share": found / count}

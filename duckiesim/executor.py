@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import itertools
 import json
 import os
 import signal
@@ -370,12 +371,7 @@ def longest_first(tasks: list[Task], indices: list[int]) -> list[int]:
 
 
 def _take(iterator: Iterable[int], count: int) -> list[int]:
-    chosen = []
-    for index in iterator:
-        chosen.append(index)
-        if len(chosen) >= count:
-            break
-    return chosen
+    return list(itertools.islice(iterator, count))
 
 
 class RayCluster(Executor):

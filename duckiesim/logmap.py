@@ -253,16 +253,15 @@ def _write_bag(path: Path, log, sensor, scans: np.ndarray, map_T_base: np.ndarra
     recorder = bagwriter.BagRecorder(path, RunConfig().bag, bagwriter.LaserFields.of_sensor(sensor),
                                      bagwriter.planar_matrix4(sensor.base_T_laser), "laser",
                                      start_stamp=float(log.stamps[scans[order[0]]]))
-    try:
+
+    def write():
         for index in order:
             scan = scans[index]
             recorder.record(float(log.stamps[scan]), log.ranges[scan], log.odom_T_base[scan],
                             estimate=map_T_base[index], covariance=np.zeros((3, 3)))
         recorder.write_map(grid, float(log.stamps[scans[order[-1]]]))
-    except BaseException:
-        recorder.abort()
-        raise
-    recorder.close()
+
+    bagwriter.recording(recorder, write)  # closed whole, or removed on a fault
 
 
 def _integrate(mapper: OccupancyMapper, config: MappingConfig, sensor, ranges: np.ndarray, map_T_base, hits: list):
