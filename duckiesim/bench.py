@@ -221,9 +221,49 @@ def bench_mapping(quick: bool) -> dict:
     duration = 30.0 if quick else 120.0
     figures = build_map(RunConfig(world="default", trajectory="explore", duration=duration), None,
                         progress=False)
+    back_end = figures["back_end"]
     return {"map_default_sim_seconds": figures["sim_seconds"], "map_default_wall_seconds": figures["wall_seconds"],
             "map_grid_update_us_per_scan": figures["grid_update_us_per_scan"],
-            "map_front_end_us_per_scan": figures["front_end_us_per_scan"]}
+            "map_front_end_us_per_scan": figures["front_end_us_per_scan"],
+            **_back_end_costs("map_default", back_end, figures["scans_used"])}
+
+
+def _back_end_costs(prefix: str, back_end: dict, scans: int) -> dict:
+    """Per-scan costs of graph SLAM's parts, and per closure search and per optimization."""
+    return {f"{prefix}_scan_matching_us_per_scan": 1e6 * back_end["front_end_seconds"] / scans,
+            f"{prefix}_closure_search_us_per_scan": 1e6 * back_end["closure_search_seconds"] / scans,
+            f"{prefix}_optimization_us_per_scan": 1e6 * back_end["optimization_seconds"] / scans,
+            f"{prefix}_ms_per_closure_search": 1e3 * back_end["closure_search_seconds"] / max(back_end["closure_searches"], 1),
+            f"{prefix}_ms_per_optimization": 1e3 * back_end["optimization_seconds"] / max(back_end["optimizations"], 1),
+            f"{prefix}_nodes": back_end["nodes"], f"{prefix}_closures_accepted": back_end["closures_accepted"]}
+
+
+LOG_MAPPING_QUICK_SCANS = 1500
+LOG_MAPPING_SCANS = 5000
+
+
+def bench_log_mapping(quick: bool) -> dict:
+    """Graph SLAM on the real Intel log's first scans (``map --log`` with its defaults): wall seconds
+    against the log's own duration, and the per-scan costs of front end, closure search and
+    optimization."""
+    from duckiesim.logmap import LogMapOptions, build_log_map, log_mapping_defaults
+
+    found = intel_data()
+    if found is None:
+        return {"map_intel": "skipped: no Intel data (data/intel/, $DUCKIESIM_INTEL)"}
+    log_path, _ = (str(path) for path in found)
+    scans = LOG_MAPPING_QUICK_SCANS if quick else LOG_MAPPING_SCANS
+    figures = build_log_map(LogMapOptions(source=log_path, first_scans=scans), log_mapping_defaults(), None,
+                            progress=False)
+    if figures["interrupted"]:
+        raise KeyboardInterrupt
+    from duckiesim.logs import open_log
+
+    stamps = open_log(log_path).stamps[:scans]
+    log_seconds = float(stamps.max() - stamps.min())
+    return {"map_intel_scans": figures["scans_used"], "map_intel_wall_seconds": figures["wall_seconds"],
+            "map_intel_log_seconds": log_seconds, "map_intel_over_realtime": log_seconds / figures["wall_seconds"],
+            **_back_end_costs("map_intel", figures["back_end"], figures["scans_used"])}
 
 
 def _time_global_search(grid, low_xy, high_xy, count: int) -> tuple[list[float], int]:
@@ -459,6 +499,7 @@ def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures.update(bench_worlds(quick))
     figures.update(bench_replay(quick, figures))
     figures.update(bench_mapping(quick))
+    figures.update(bench_log_mapping(quick))
     figures.update(bench_global_search(quick))
     figures.update(bench_global_search_building(quick))
     scan_cost, table = bench_scan_cost(quick)

@@ -506,7 +506,7 @@ def _cmd_map_log(args) -> int:
     if unknown:
         raise DuckiesimError(f"{args.config}: a log's map reads only the mapping section, not {', '.join(sorted(unknown))}")
     mapping = configuration.from_dict(type(log_mapping_defaults()),
-                                      {**configuration.to_dict(log_mapping_defaults()), **(data.get("mapping") or {})},
+                                      configuration.merged(configuration.to_dict(log_mapping_defaults()), data.get("mapping") or {}),
                                       f"{args.config}: mapping" if args.config else "mapping")
     if args.resolution is not None:
         mapping = configuration.override(mapping, {"resolution": args.resolution}, {"resolution": "--resolution"})
@@ -685,7 +685,7 @@ def main(argv: list[str] | None = None) -> int:
         print("duckiesim: interrupted", file=sys.stderr)
         return interrupts.exit_status()
     except Exception as error:  # a signal inside a C extension's import arrives as its ImportError
-        if not caused_by_interrupt(error):
+        if not (caused_by_interrupt(error) or interrupts.last_signal() is not None):
             raise
         print("duckiesim: interrupted", file=sys.stderr)
         return interrupts.exit_status()

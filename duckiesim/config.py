@@ -6,6 +6,7 @@ its error. ``to_dict`` gives the fully resolved configuration that a run writes 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import reprlib
@@ -392,6 +393,15 @@ def override(config, values: dict, names: dict[str, str] | None = None):
                 raise ConfigError(f"{where}{message[len(key):]}") from None
             raise ConfigError(f"{where}: {message}") from None
     return config
+
+
+def merged(defaults: dict, update: dict) -> dict:
+    """``defaults`` (a ``to_dict``) with ``update`` (a file's section) laid over it, key by key in
+    nested mappings: a file that sets one front-end key keeps the defaults' other ones."""
+    out = copy.deepcopy(defaults)
+    for key, value in update.items():
+        out[key] = merged(out[key], value) if isinstance(out.get(key), dict) and isinstance(value, dict) else value
+    return out
 
 
 def replace_nested(config, overrides: dict):

@@ -21,7 +21,6 @@ installed package). A replay is deterministic per seed; ``seeds`` defaults to ``
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import re
 import time
@@ -225,16 +224,6 @@ def _check_replays(scenario: "Scenario") -> None:
             raise type(error)(f"{scenario.path}: variant {run.variant!r}, seed {run.seed}: {error}") from None
 
 
-def _merge(base: dict, override: dict) -> dict:
-    merged = copy.deepcopy(base)
-    for key, value in override.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = value
-    return merged
-
-
 def known_scenarios() -> dict[str, Path]:
     return {path.stem: path for path in sorted(resources.experiments_dir().glob("*.yaml"))}
 
@@ -300,14 +289,14 @@ def load_scenario(name_or_path: str) -> Scenario:
             raise ConfigError(f"{where} ({variant['name']}): '{kind}' must be a mapping of {kind} settings")
         if "seed" in override:
             raise ConfigError(f"{where} ({variant['name']}): {kind}: seed is set by 'seeds', not in a variant")
-        merged = _merge({k: v for k, v in base.items() if k != "map" or "map" not in override}, override)
+        merged = configuration.merged({k: v for k, v in base.items() if k != "map" or "map" not in override}, override)
         for cell in cells:
             name = str(variant["name"])
             settings, what = merged, f"{where} ({name})"
             if cell is not None:
                 name = f"{name}/{cell.name}" if has_variants else cell.name
                 check_variant_name(name, f"{where} ({variant['name']}), sweep cell {cell.name}")
-                settings, what = _merge(merged, cell.override()), f"{where} ({variant['name']}), sweep cell {cell.name}"
+                settings, what = configuration.merged(merged, cell.override()), f"{where} ({variant['name']}), sweep cell {cell.name}"
             for seed in seeds:
                 if replays is not None:
                     run = replays.run(name, seed, settings, what)
@@ -441,7 +430,7 @@ class _ReplayBuilder:
         mapping = spec.get("mapping") or {}
         if not isinstance(mapping, dict):
             raise ConfigError(f"{where}: mapping must be a mapping of map settings")
-        mapping = configuration.from_dict(type(defaults), {**configuration.to_dict(defaults), **mapping},
+        mapping = configuration.from_dict(type(defaults), configuration.merged(configuration.to_dict(defaults), mapping),
                                           f"{where}: mapping")
         key = repr((configuration.to_dict(options), configuration.to_dict(mapping)))
         if key not in self.maps:

@@ -36,9 +36,12 @@ def _raise_interrupt(number, frame):
 
 
 def install() -> None:
-    """SIGTERM raises KeyboardInterrupt like SIGINT does (main thread only)."""
+    """SIGTERM raises KeyboardInterrupt like SIGINT does, and both are remembered (main thread
+    only): a library that swallows the KeyboardInterrupt while it imports (trimesh keeps it for
+    later and then fails with a TypeError) leaves the record that a signal came."""
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, _raise_interrupt)
 
 
 @contextlib.contextmanager

@@ -24,7 +24,7 @@ from duckiesim.maps import OccupancyGrid, grid_to_points, save_map, signed_dista
 from duckiesim.mapping import MappingConfig, OccupancyMapper, map_quality
 from duckiesim.runner import execute, prepare
 from duckiesim.scan import scan_to_points, shadow_filter
-from duckiesim.slam import ScanMatchingFrontEnd
+from duckiesim.graphslam import GraphSlam
 from duckiesim.world import obstacle_bounds, obstacle_shapes
 
 # A true surface point counts as seen if a return that the grid takes (within the mapping range,
@@ -92,8 +92,9 @@ def check_returns(run_config: RunConfig, laser, config: MappingConfig) -> None:
 
 
 class _MapBuilder:
-    """Consumes the run loop's scans: estimates the pose (front end or truth) of every
-    ``scan_stride``-th scan and puts it in the grid."""
+    """Consumes the run loop's scans: estimates the pose (graph SLAM or truth) of every
+    ``scan_stride``-th scan; ``finish`` puts them in the grid at their final poses (the back end
+    moves them until the last loop closes)."""
 
     def __init__(self, setup, config: MappingConfig):
         robot, start = setup.robot, setup.world.spawn_map_T_base
@@ -105,8 +106,10 @@ class _MapBuilder:
         x_min, y_min = x0 + first_col * res, y0 + first_row * res
         self.mapper = OccupancyMapper(res, (x_min, y_min, x_min + cols * res, y_min + rows * res),
                                       clearing_range=config.max_mapping_range)
-        self.front_end = ScanMatchingFrontEnd(robot.base_T_laser, start, config.front_end, robot.laser.angle_increment)
-        self.stamps, self.estimated, self.truth, self.hits, self.grazing_hits = [], [], [], [], []
+        self.slam = GraphSlam(robot.base_T_laser, start, config.front_end, config.back_end, robot.laser.angle_increment)
+        self.stamps, self.live, self.truth, self.hits, self.grazing_hits, self.mapped = [], [], [], [], [], []
+        self.estimated: np.ndarray | None = None  # by finish: every used scan's final pose ...
+        self.front_end_only: np.ndarray | None = None  # ... and the one the front end alone gave it
         self.grid_seconds = self.front_end_seconds = 0.0
 
     def __call__(self, index: int, frame, estimate) -> None:
@@ -116,25 +119,38 @@ class _MapBuilder:
         beams = slice(None, None, config.beam_stride)
         began = time.perf_counter()
         if config.poses == "slam":
-            map_T_base = self.front_end.step(frame.odom_T_base, scan_to_points(frame.ranges[beams], self.beam_angles[beams]))
+            map_T_base = self.slam.step(frame.stamp, frame.odom_T_base,
+                                        scan_to_points(frame.ranges[beams], self.beam_angles[beams]))
         else:
             map_T_base = frame.map_T_base
-        middle = time.perf_counter()
+        self.front_end_seconds += time.perf_counter() - began
         # Grazing returns from far away smear walls: beyond the mapping range, clear only.
         within = np.where(frame.ranges > config.max_mapping_range, np.inf, frame.ranges)
         mapped = shadow_filter(within, self.beam_angles, config.shadow_min_angle_deg)
-        self.mapper.integrate(se2.compose(map_T_base, self.base_T_laser), mapped, self.beam_angles,
-                              laser.range_max, laser.range_min)
-        self.grid_seconds += time.perf_counter() - middle
-        self.front_end_seconds += middle - began
         # appended last and together: an interrupt leaves the lists the same length
         hits = se2.transform_points(frame.map_T_laser, scan_to_points(mapped, self.beam_angles))
         grazing_hits = se2.transform_points(frame.map_T_laser, scan_to_points(within, self.beam_angles))
         self.stamps.append(frame.stamp)
-        self.estimated.append(map_T_base)
+        self.live.append(map_T_base)
         self.truth.append(frame.map_T_base)
+        self.mapped.append(mapped)
         self.hits.append(hits)
         self.grazing_hits.append(grazing_hits)
+
+    def finish(self) -> None:
+        """The last optimization, then every used scan into the grid at its final pose."""
+        if self.config.poses == "slam":
+            self.slam.finish()
+            self.estimated = self.slam.scan_poses()[:len(self.stamps)]
+            self.front_end_only = self.slam.scan_poses(without_closures=True)[:len(self.stamps)]
+        else:
+            self.estimated = np.array(self.truth)
+        began = time.perf_counter()
+        laser = self.laser
+        for map_T_base, mapped in zip(self.estimated, self.mapped):
+            self.mapper.integrate(se2.compose(map_T_base, self.base_T_laser), mapped, self.beam_angles,
+                                  laser.range_max, laser.range_min)
+        self.grid_seconds += time.perf_counter() - began
 
 
 def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True, driver=None,
@@ -156,7 +172,7 @@ def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True,
         def on_step(index, frame, estimate):
             used = len(builder.stamps)
             builder(index, frame, estimate)
-            pose = builder.estimated[-1] if len(builder.stamps) > used else None  # the front end's, at scans it took
+            pose = builder.live[-1] if len(builder.stamps) > used else None  # SLAM's estimate then, at scans it took
             recorder.record(frame.stamp, frame.ranges, frame.odom_T_base, frame.map_T_base, pose,
                             None if pose is None else np.zeros((3, 3)))
     try:
@@ -174,12 +190,36 @@ def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True,
     return figures
 
 
+# A closure whose measured pose is this far from the true one joined two different places.
+FALSE_CLOSURE_M = 0.3
+FALSE_CLOSURE_DEG = 10.0
+
+
+def _closures_against_truth(slam, stamps, truth: np.ndarray) -> dict:
+    """Each accepted closure's measurement against the true relative pose of its two nodes: how
+    far off the worst one is, and how many joined different places (the simulator knows)."""
+    index = {stamp: k for k, stamp in enumerate(stamps)}
+    errors = []
+    for closure in slam.closures:
+        if closure.status != "accepted":
+            continue
+        true = se2.between(truth[index[slam.node_stamps[closure.anchor]]], truth[index[slam.node_stamps[closure.node]]])
+        error = se2.between(true, np.array(closure.anchor_T_base))
+        errors.append((float(np.hypot(error[0], error[1])), float(np.degrees(abs(error[2])))))
+    errors = np.array(errors).reshape(-1, 2)
+    return {"closures_true_error_max_m": float(errors[:, 0].max()) if len(errors) else None,
+            "closures_true_error_max_deg": float(errors[:, 1].max()) if len(errors) else None,
+            "closures_false_accepted": int(np.sum((errors[:, 0] > FALSE_CLOSURE_M)
+                                                  | (errors[:, 1] > FALSE_CLOSURE_DEG)))}
+
+
 def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: RunConfig, prefix: Path | None,
             interrupted: bool, wall: float, stop: interrupts.Stop, recorder=None) -> dict:
     if not builder.stamps:
         raise ConfigError(f"map: the run ended before the first scan it would use "
                           f"(duration {run_config.duration:g} s)")
-    laser, mapper, front_end = setup.robot.laser, builder.mapper, builder.front_end
+    builder.finish()
+    laser, mapper, slam = setup.robot.laser, builder.mapper, builder.slam
     stamps, hits, grazing_hits = builder.stamps, builder.hits, builder.grazing_hits
     grid_seconds, front_end_seconds = builder.grid_seconds, builder.front_end_seconds
     grid = _crop(mapper.to_grid(), lattice=builder.lattice)
@@ -200,8 +240,9 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
     matched = grid_to_points(grid, surface_offset_m=laser.noise_stddev)
     offsets = signed_distance(matched, polygons, circles)
     offsets = offsets[np.abs(offsets) < 5 * map_config.resolution]
-    estimated, truth = np.array(builder.estimated), np.array(builder.truth)
+    estimated, truth = builder.estimated, np.array(builder.truth)
     errors = np.hypot(*(estimated[:, :2] - truth[:, :2]).T)
+    live_errors = np.hypot(*(np.array(builder.live)[:, :2] - truth[:, :2]).T)
     figures = {
         "world": setup.world.name, "poses": map_config.poses, "resolution": map_config.resolution,
         "seed": run_config.seed, "trajectory": run_config.trajectory, "sim_seconds": float(stamps[-1]),
@@ -213,12 +254,24 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
         # laser's stddev is a first guess: a noisier laser's walls stand less than one stddev out)
         "surface_offset_m": float(laser.noise_stddev + offsets.mean()),
         "surface_points_stddev_m": float(offsets.std()),
+        # the map's poses (after the back end) against the true ones
         "front_end_end_drift_m": float(errors[-1]),
         "front_end_max_error_m": float(errors.max()),
         "front_end_end_yaw_drift_deg": float(np.degrees(abs(se2.wrap_angle(estimated[-1, 2] - truth[-1, 2])))),
+        "ate_rmse_m": float(np.sqrt(np.mean(errors ** 2))),
+        # the estimate as it was when each scan came (before later closures moved it)
+        "live_ate_rmse_m": float(np.sqrt(np.mean(live_errors ** 2))),
+        "live_max_error_m": float(live_errors.max()),
         "front_end_us_per_scan": 1e6 * front_end_seconds / len(stamps),
         "grid_update_us_per_scan": 1e6 * grid_seconds / len(stamps),
-        "front_end_failed_scans": front_end.failed_scans,
+        "front_end_failed_scans": slam.front_end.failed_scans,
+        "back_end": None if map_config.poses != "slam" else {
+            **slam.figures(),
+            "front_end_only_ate_rmse_m": float(np.sqrt(np.mean(np.sum(
+                (builder.front_end_only[:, :2] - truth[:, :2]) ** 2, axis=1)))),
+            "front_end_only_end_drift_m": float(np.hypot(*(builder.front_end_only[-1, :2] - truth[-1, :2]))),
+            **_closures_against_truth(slam, stamps, truth),
+        },
         "interrupted": interrupted,
     }
     if prefix is not None:
@@ -226,6 +279,8 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
         save_map(grid, prefix)
         tum.write_tum(prefix.with_name(prefix.name + ".tum"), np.array(stamps), estimated)
         outputs.write_yaml(prefix.with_name(prefix.name + ".config.yaml"), configuration.to_dict(run_config))
+        if map_config.poses == "slam":
+            outputs.write_json(prefix.with_name(prefix.name + ".graph.json"), slam.graph_document())
     figures["interrupted"] = interrupted or stop.requested
     if prefix is not None:
         outputs.write_json(prefix.with_name(prefix.name + ".json"), figures)  # last: it says whether all is there

@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from duckiesim.errors import ConfigError
+from duckiesim.localization.global_search import GlobalSearchConfig
 from duckiesim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 
 
@@ -33,14 +34,25 @@ class FrontEndConfig:
     # 720-beam 180-degree laser, 2 of a 1-degree SICK)
     normal_window_deg: float = 2.0
     normal_baseline_m: tuple[float, float] = (0.08, 0.5)  # ... if this far apart: one surface
+    # the scans are registered against the last this many keyframes (0: all; a log's default is 40,
+    # see logmap.LOG_LOCAL_MAP_KEYFRAMES)
+    local_map_keyframes: int = 0
+    # what one keyframe-to-keyframe edge of the pose graph is worth: along the directions the scan
+    # fixes, and along those only the odometry does (a corridor's axis)
+    edge_sigma_m: float = 0.02
+    edge_sigma_deg: float = 0.5
+    odometry_sigma_m: float = 0.1
+    odometry_sigma_deg: float = 3.0
 
     def __post_init__(self):
-        for name, high in (("max_points_per_voxel", 10_000), ("max_iterations", 10_000), ("min_points", 10**6)):
+        for name, low, high in (("max_points_per_voxel", 1, 10_000), ("max_iterations", 1, 10_000),
+                                ("min_points", 1, 10**6), ("local_map_keyframes", 0, 100_000)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= high:
-                raise ConfigError(f"mapping.front_end.{name} must be an integer in [1, {high:,}], not {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ConfigError(f"mapping.front_end.{name} must be an integer in [{low}, {high:,}], not {value!r}")
         for name in ("voxel_size_m", "max_correspondence_m", "kernel_m2", "convergence", "scan_voxel_m",
-                     "keyframe_distance_m", "keyframe_angle_rad", "min_relative_information", "normal_window_deg", *(
+                     "keyframe_distance_m", "keyframe_angle_rad", "min_relative_information", "normal_window_deg",
+                     "edge_sigma_m", "edge_sigma_deg", "odometry_sigma_m", "odometry_sigma_deg", *(
                          f"normal_baseline_m[{i}]" for i in range(2))):
             value = self.normal_baseline_m[int(name[-2])] if name.startswith("normal_baseline") else getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
@@ -48,6 +60,69 @@ class FrontEndConfig:
         if not self.normal_baseline_m[0] < self.normal_baseline_m[1]:
             raise ConfigError("mapping.front_end.normal_baseline_m must be (shortest, longest) with shortest < longest")
 
+
+
+@dataclass(frozen=True)
+class BackEndConfig:
+    """The pose-graph back end of ``duckiesim map`` (``mapping.back_end``; graphslam.py says how
+    each knob is used)."""
+
+    enabled: bool = True
+    submap_nodes: int = 20  # consecutive nodes per submap
+    submap_resolution_m: float = 0.05
+    submap_range_m: float = 10.0  # returns beyond this do not go into a submap's grid
+    min_separation_nodes: int = 60  # a submap that ended this many nodes ago can close a loop
+    closure_every_nodes: int = 2  # loop closure is tried on every this many nodes
+    search_radius_m: float = 4.0  # candidate submaps have a node this close to the current estimate
+    max_candidates: int = 2  # submaps searched per try, nearest first
+    min_score: float = 0.5  # global search score of the best hypothesis
+    min_inlier_share: float = 0.6
+    ambiguity_margin: float = 0.1  # the best must lead every other place in the submap by this
+    # the match must lie this close to where the graph puts the node, plus the drift allowed per
+    # metre driven since the last accepted closure (the front end's drift; 1-3% on Intel), at most
+    # the max ...
+    gate_m: float = 0.5
+    gate_per_m: float = 0.1
+    max_gate_m: float = 5.0
+    gate_deg: float = 10.0  # ... and turned by at most this, plus so much per metre, at most the max
+    gate_deg_per_m: float = 1.0
+    max_gate_deg: float = 45.0
+    # a match that moves the node more than this is added only once a second one confirms it ...
+    confirm_free_m: float = 0.15
+    confirm_free_deg: float = 3.0
+    confirm_window_nodes: int = 40  # ... found within this many nodes ...
+    confirm_m: float = 0.1  # ... that puts the two nodes this close to the front end's relative pose
+    confirm_deg: float = 2.0
+    submap_cooldown_nodes: int = 10  # after a closure into a submap, it is searched again this many nodes later
+    closure_sigma_m: float = 0.05  # a closure edge's stated precision in x, y ...
+    closure_sigma_deg: float = 1.0  # ... and yaw
+    cauchy_scale: float = 3.0  # whitened residual at which a closure counts half
+    outlier_chi2: float = 60.0  # closures beyond this after optimization are switched off
+    optimize_every: int = 4  # closures between optimizations ...
+    optimize_innovation_m: float = 0.1  # ... unless one moves the estimate by this much
+    global_search: GlobalSearchConfig = field(default_factory=lambda: GlobalSearchConfig(max_hypotheses=5))
+
+    def __post_init__(self):
+        for name, low, high in (("submap_nodes", 2, 100_000), ("min_separation_nodes", 1, 10**7),
+                                ("closure_every_nodes", 1, 10**7), ("max_candidates", 1, 1000),
+                                ("optimize_every", 1, 10**6), ("submap_cooldown_nodes", 0, 10**7),
+                                ("confirm_window_nodes", 1, 10**7)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ConfigError(f"mapping.back_end.{name} must be an integer in [{low}, {high:,}], not {value!r}")
+        for name in ("submap_resolution_m", "submap_range_m", "search_radius_m", "gate_m", "gate_deg", "gate_per_m",
+                     "max_gate_m", "gate_deg_per_m", "max_gate_deg",
+                     "closure_sigma_m", "closure_sigma_deg", "cauchy_scale", "confirm_free_m", "confirm_free_deg",
+                     "confirm_m", "confirm_deg", "outlier_chi2", "optimize_innovation_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"mapping.back_end.{name} must be a positive number, not {value!r}")
+        for name in ("min_score", "min_inlier_share", "ambiguity_margin"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
+                raise ConfigError(f"mapping.back_end.{name} must be in [0, 1], not {value!r}")
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"mapping.back_end.enabled must be true or false, not {self.enabled!r}")
 
 
 @dataclass(frozen=True)
@@ -61,6 +136,7 @@ class MappingConfig:
     shadow_min_angle_deg: float = 10.0  # grazing returns are left out of the grid
     beam_stride: int = 1  # the front end registers every this many beams (halving lost 0.5 deg of yaw)
     front_end: FrontEndConfig = field(default_factory=FrontEndConfig)
+    back_end: BackEndConfig = field(default_factory=BackEndConfig)
 
     def __post_init__(self):
         if self.poses not in ("slam", "truth"):

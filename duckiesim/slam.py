@@ -1,11 +1,15 @@
-"""A scan-matching front end for mapping: each scan is registered with kiss-icp against the map
-built so far, starting from the previous estimate moved by the wheel odometry. It never sees the
-simulator's true pose (only the start pose it is told, which fixes where the map frame is).
+"""A scan-matching front end for mapping: each scan is registered with kiss-icp against a local map
+(the last ``local_map_keyframes`` keyframes; 0: every keyframe so far), starting from the previous
+estimate moved by the wheel odometry. It never sees the simulator's true pose (only the start pose
+it is told, which fixes where the map frame is). The back end (``graphslam.py``) moves its
+keyframes when loops close and re-anchors it (``reanchor``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from collections import deque
+
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
 
@@ -13,7 +17,7 @@ from duckiesim import se2
 from duckiesim.mapping import FrontEndConfig
 
 
-def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
+def voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
     """The first point of each voxel: near returns are dense, far ones keep their weight."""
     if voxel <= 0 or len(points) == 0:
         return points
@@ -21,7 +25,7 @@ def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
     return points[np.sort(first)]
 
 
-def _xyz(points_xy: np.ndarray) -> np.ndarray:
+def xyz(points_xy: np.ndarray) -> np.ndarray:
     return np.column_stack([points_xy, np.zeros(len(points_xy))])
 
 
@@ -38,7 +42,13 @@ class ScanMatchingFrontEnd:
                                           convergence_criterion=config.convergence, max_num_threads=1)
         self._last_odom: np.ndarray | None = None
         self._last_keyframe: np.ndarray | None = None
+        # the local map's keyframes: [map_T_laser, points_laser], newest last
+        self._window: deque = deque(maxlen=config.local_map_keyframes or None)
         self.failed_scans = 0
+        self.keyframe = False  # whether the last scan became a keyframe
+        # information (x, y, yaw in the base frame) the last scan's registration carried; the
+        # odometry's alone where the scan fixed nothing
+        self.information = np.zeros((3, 3))
 
     def step(self, odom_T_base: np.ndarray, points_laser: np.ndarray) -> np.ndarray:
         """Register one scan; returns the estimated map_T_base."""
@@ -46,12 +56,13 @@ class ScanMatchingFrontEnd:
         if self._last_odom is not None:
             self.map_T_base = se2.compose(self.map_T_base, se2.between(self._last_odom, odom_T_base))
         self._last_odom = np.asarray(odom_T_base, dtype=float)
+        self.keyframe, self.information = False, np.zeros((3, 3))
         if len(points_laser) < config.min_points:
             self.failed_scans += 1
             return self.map_T_base.copy()
         guess = se2.compose(self.map_T_base, self.base_T_laser)
         if not self._map.empty():
-            aligned = self._registration.align_points_to_map(_xyz(_voxel_thin(points_laser, config.scan_voxel_m)),
+            aligned = self._registration.align_points_to_map(xyz(voxel_thin(points_laser, config.scan_voxel_m)),
                                                              self._map, se2.to_matrix4(guess),
                                                              config.max_correspondence_m, config.kernel_m2)
             map_T_laser = self._keep_odometry_where_unconstrained(guess, se2.from_matrix(np.asarray(aligned)),
@@ -60,9 +71,39 @@ class ScanMatchingFrontEnd:
         else:
             map_T_laser = guess
         if self._is_keyframe():
-            self._map.add_points(_xyz(se2.transform_points(map_T_laser, points_laser)))
+            self._add_keyframe(map_T_laser, points_laser)
             self._last_keyframe = self.map_T_base.copy()
+            self.keyframe = True
         return self.map_T_base.copy()
+
+    def _add_keyframe(self, map_T_laser: np.ndarray, points_laser: np.ndarray) -> None:
+        full = self._window.maxlen is not None and len(self._window) == self._window.maxlen
+        self._window.append([np.asarray(map_T_laser, dtype=float), np.asarray(points_laser, dtype=float)])
+        if full:  # the oldest fell out: the local map is rebuilt from those left
+            self._rebuild_map()
+        else:
+            self._map.add_points(xyz(se2.transform_points(map_T_laser, points_laser)))
+
+    def _rebuild_map(self) -> None:
+        self._map.clear()
+        self._map.add_points(xyz(np.vstack([se2.transform_points(pose, points) for pose, points in self._window])))
+
+    def reanchor(self, map_T_base: np.ndarray, keyframe_poses: list[np.ndarray] | None = None) -> None:
+        """The back end moved things: the robot is now at ``map_T_base`` and the local map's
+        keyframes (oldest first, base poses) at ``keyframe_poses``."""
+        moved = se2.between(self.map_T_base, np.asarray(map_T_base, dtype=float))
+        self.map_T_base = np.asarray(map_T_base, dtype=float).copy()
+        if self._last_keyframe is not None:
+            self._last_keyframe = se2.compose(self._last_keyframe, moved) if keyframe_poses is None else \
+                np.asarray(keyframe_poses[-1], dtype=float).copy()
+        if keyframe_poses is not None:
+            for entry, pose in zip(self._window, keyframe_poses):
+                entry[0] = se2.compose(pose, self.base_T_laser)
+            self._rebuild_map()
+
+    @property
+    def window_size(self) -> int:
+        return len(self._window)
 
     def _keep_odometry_where_unconstrained(self, guess: np.ndarray, aligned: np.ndarray,
                                            points_laser: np.ndarray) -> np.ndarray:
@@ -84,11 +125,30 @@ class ScanMatchingFrontEnd:
         lever = points[k:-k][same] - aligned[:2]  # rotation about the laser (yaw in metres at 1 m)
         jacobian = np.column_stack([normal, normal[:, 1] * lever[:, 0] - normal[:, 0] * lever[:, 1]])
         values, vectors = np.linalg.eigh(jacobian.T @ jacobian)
-        constrained = vectors[:, values >= self.config.min_relative_information * values[-1]]
+        strong = values >= self.config.min_relative_information * values[-1]
+        constrained = vectors[:, strong]
+        self.information = self._edge_information(vectors, strong, aligned[2])
         correction = aligned - guess
         correction[2] = se2.wrap_angle(correction[2])
         kept = constrained @ (constrained.T @ correction)
         return np.array([guess[0] + kept[0], guess[1] + kept[1], se2.wrap_angle(guess[2] + kept[2])])
+
+    def _edge_information(self, vectors: np.ndarray, strong: np.ndarray, map_yaw: float) -> np.ndarray:
+        """What this registration tells, as information over (x, y, yaw) in the laser frame: the
+        front end's stated precision (``edge_sigma_m``, ``edge_sigma_deg``) along the directions
+        the scan fixes, the odometry's (``odometry_sigma_m``, ``odometry_sigma_deg``) along those it
+        leaves to the odometry (a corridor's axis)."""
+        config = self.config
+        rotation = np.eye(3)
+        c, s = np.cos(map_yaw), np.sin(map_yaw)
+        rotation[:2, :2] = [[c, s], [-s, c]]  # map -> laser for the x, y part
+        basis = rotation @ vectors
+        share_xy = basis[0] ** 2 + basis[1] ** 2  # of each unit direction: in x, y (m) and in yaw (rad)
+        strong_precision = share_xy * config.edge_sigma_m ** -2 + basis[2] ** 2 * np.radians(config.edge_sigma_deg) ** -2
+        weak_precision = (share_xy * config.odometry_sigma_m ** -2
+                          + basis[2] ** 2 * np.radians(config.odometry_sigma_deg) ** -2)
+        precision = np.where(strong, strong_precision, weak_precision)
+        return (basis * precision) @ basis.T
 
     def _is_keyframe(self) -> bool:
         if self._last_keyframe is None:

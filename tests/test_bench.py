@@ -19,10 +19,15 @@ def test_bench_writes_all_figures(tmp_path, capsys):
                 "localize_amcl_us_median", "localize_ekf_icp_original_us_p95", "run_amcl_realtime_factor",
                 "amcl_over_ekf_icp_us_median", "amcl_over_ekf_icp_cpu_per_sim_s", "localize_amcl_cpu_s_per_sim_s",
                 "amcl_update_over_ekf_icp_update", "localize_amcl_cpu_ms_per_correction_median",
-                "map_grid_update_us_per_scan", "map_front_end_us_per_scan",
+                "map_grid_update_us_per_scan", "map_front_end_us_per_scan", "map_default_scan_matching_us_per_scan",
+                "map_default_ms_per_closure_search", "map_default_nodes",
                 "global_search_office_s_median", "global_search_office_s_max"):
         assert figures[key] > 0, key
     assert figures["beams"] == 720
+    if "map_intel" not in figures:  # the Intel log's graph SLAM, when the data is there
+        assert figures["map_intel_scans"] > 0 and figures["map_intel_over_realtime"] > 0
+        for part in ("scan_matching", "closure_search", "optimization"):
+            assert figures[f"map_intel_{part}_us_per_scan"] > 0, part
     out = capsys.readouterr().out
     assert "laser_vs_raw_ratio" in out
     assert figures["global_search_50x30m_s_median"] > 0 and figures["global_search_50x30m_found_share"] > 0

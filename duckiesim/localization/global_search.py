@@ -231,7 +231,10 @@ class GlobalSearch:
         """
         return self.search_detailed(points_laser, max_hypotheses).hypotheses
 
-    def search_detailed(self, points_laser, max_hypotheses: int | None = None) -> SearchResult:
+    def search_detailed(self, points_laser, max_hypotheses: int | None = None, window=None) -> SearchResult:
+        """``window`` (map_T_laser guess, radius m, yaw half-width rad): only laser positions within
+        the radius of the guess's and yaws within the half-width of its yaw are searched (a loop
+        closure's gate); None: everywhere."""
         config = self.config
         max_hypotheses = config.max_hypotheses if max_hypotheses is None else int(max_hypotheses)
         start = time.perf_counter()
@@ -247,7 +250,12 @@ class GlobalSearch:
         coarse = _spread_along(near, config.coarse_points)
         fine = _spread_along(points, config.refine_points)
 
-        leaves, leaf_scores = self._branch_and_bound(coarse, stats)
+        roots, yaws = self._roots, np.arange(len(self._yaws))
+        if window is not None:
+            roots, yaws = self._window(*window)
+            if len(roots) == 0 or len(yaws) == 0:
+                return SearchResult([], False, stats)
+        leaves, leaf_scores = self._branch_and_bound(coarse, stats, roots, yaws)
         stats["t_coarse_s"] = time.perf_counter() - start
         if len(leaves) == 0:
             return SearchResult([], False, stats)
@@ -323,13 +331,26 @@ class GlobalSearch:
         valid = self._candidate_levels[level - 1][child_flat]
         return child_yaw[valid], child_flat[valid]
 
-    def _branch_and_bound(self, points, stats):
+    def _window(self, map_T_laser, radius_m: float, yaw_half_rad: float):
+        """The top-level blocks that reach within ``radius_m`` of the guess's position, and the yaw
+        indices within ``yaw_half_rad`` of its yaw."""
+        guess = se2.compose(self._grid_T_map, np.asarray(map_T_laser, dtype=float))
+        block = 2 ** self.config.levels * self._cres
+        rows, cols = np.divmod(self._roots, self._wp)
+        centre_x = (cols - self._pad) * self._cres + 0.5 * block
+        centre_y = (rows - self._pad) * self._cres + 0.5 * block
+        reach = radius_m + block / math.sqrt(2.0)
+        roots = self._roots[np.hypot(centre_x - guess[0], centre_y - guess[1]) <= reach]
+        step = self._yaws[1] - self._yaws[0] if len(self._yaws) > 1 else 2 * math.pi
+        yaws = np.nonzero(np.abs(se2.wrap_angle(self._yaws - guess[2])) <= yaw_half_rad + 0.5 * step)[0]
+        return roots, yaws
+
+    def _branch_and_bound(self, points, stats, roots, yaws):
         config = self.config
         offsets = self._offsets(points)
         top = config.levels
-        n_yaw = len(self._yaws)
-        yaw_index = np.repeat(np.arange(n_yaw), len(self._roots))
-        flat = np.tile(self._roots, n_yaw)
+        yaw_index = np.repeat(yaws, len(roots))
+        flat = np.tile(roots, len(yaws))
         bounds = self._bounds(top, yaw_index, flat, offsets)
         evaluated = [len(flat)]
 

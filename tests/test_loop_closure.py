@@ -1,0 +1,148 @@
+"""The back end of ``duckiesim map`` against the simulator's truth: loops close where they should
+and never between look-alike places; the pose graph's optimizer and its robust kernel on known
+geometry."""
+
+import json
+
+import numpy as np
+import pytest
+
+from duckiesim import se2
+from duckiesim.config import RunConfig, from_dict, to_dict
+from duckiesim.drive import REAL_ROBOT_ENCODERS
+from duckiesim.mapmaker import build_map
+from duckiesim.posegraph import LOOP, PoseGraph
+
+ROOM_CENTRES = (3.0, 7.5, 12.0)  # identical rooms north of one corridor, 4.5 m apart
+CORRIDOR_END = 15.0
+
+
+def _box(name, x0, y0, x1, y1):
+    return (f'<geom name="{name}" type="box" pos="{(x0 + x1) / 2:.3f} {(y0 + y1) / 2:.3f} 0.3" '
+            f'size="{max((x1 - x0) / 2, 0.05):.3f} {max((y1 - y0) / 2, 0.05):.3f} 0.3"/>')
+
+
+def _identical_rooms_world(path):
+    """A corridor (y in [-1, 1]) with three identical rooms (3 x 3 m, a 1 m door, a box in the same
+    corner) opening north: a scan in one room fits the others exactly."""
+    geoms = [_box("south", 0.0, -1.05, CORRIDOR_END, -0.95), _box("west", -0.05, -1.0, 0.05, 1.0),
+             _box("east", CORRIDOR_END - 0.05, -1.0, CORRIDOR_END + 0.05, 1.0)]
+    x = 0.0
+    for k, centre in enumerate(ROOM_CENTRES):
+        geoms.append(_box(f"north{k}", x, 0.95, centre - 0.5, 1.05))  # the corridor's wall up to the door
+        x = centre + 0.5
+        geoms += [_box(f"room{k}_w", centre - 1.55, 1.0, centre - 1.45, 4.0),
+                  _box(f"room{k}_e", centre + 1.45, 1.0, centre + 1.55, 4.0),
+                  _box(f"room{k}_n", centre - 1.55, 3.95, centre + 1.55, 4.05),
+                  _box(f"room{k}_box", centre + 0.5, 2.8, centre + 0.9, 3.2)]
+    geoms.append(_box("north_end", x, 0.95, CORRIDOR_END, 1.05))
+    path.write_text('<mujoco model="identical_rooms"><worldbody>'
+                    '<geom name="floor" type="plane" size="20 20 0.1"/>' + "".join(geoms) +
+                    '<site name="spawn" pos="1 0 0" euler="0 0 0"/></worldbody></mujoco>')
+    return path
+
+
+def _there_and_back(path):
+    """Along the corridor into every room and out, then back the same way."""
+    out = [[1.0, 0.0]]
+    for centre in ROOM_CENTRES:
+        out += [[centre, 0.0], [centre, 2.2], [centre, 0.0]]
+    out.append([CORRIDOR_END - 1.0, 0.0])
+    route = out + out[-2::-1]
+    path.write_text("speed: 0.35\nwaypoints:\n" + "".join(f"  - [{x}, {y}]\n" for x, y in route))
+    return path
+
+
+@pytest.fixture(scope="module")
+def identical_rooms(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("rooms")
+    config = from_dict(RunConfig, {
+        "world": str(_identical_rooms_world(folder / "rooms.xml")),
+        "trajectory": str(_there_and_back(folder / "route.yaml")), "duration": 200.0,
+        # a real robot's odometry: the front end alone drifts decimetres, and the rooms invite closures
+        "simulation": {"encoders": to_dict(REAL_ROBOT_ENCODERS)},
+        "mapping": {"front_end": {"local_map_keyframes": 40}}}, "test")
+    figures = build_map(config, folder / "map", progress=False)
+    return figures, json.loads((folder / "map.graph.json").read_text())
+
+
+def test_identical_rooms_close_loops_but_never_between_rooms(identical_rooms):
+    figures, graph = identical_rooms
+    back_end = figures["back_end"]
+    assert back_end["closures_accepted"] >= 5
+    # every accepted closure's measurement is within a few cm of the true relative pose; one
+    # between two rooms would be 4.5 m off
+    assert back_end["closures_false_accepted"] == 0
+    assert back_end["closures_true_error_max_m"] < 0.15
+    loops = [edge for edge in graph["edges"] if edge["kind"] == LOOP]
+    assert sum(edge["enabled"] for edge in loops) >= 5
+    assert back_end["front_end_only_ate_rmse_m"] > 0.1 and figures["ate_rmse_m"] < 0.06
+
+
+def test_graph_file_holds_the_nodes_edges_and_closures(identical_rooms):
+    figures, graph = identical_rooms
+    assert len(graph["nodes"]) == figures["back_end"]["nodes"]
+    stamps = [node["stamp"] for node in graph["nodes"]]
+    assert stamps == sorted(stamps)
+    odometry = [edge for edge in graph["edges"] if edge["kind"] == "odometry"]
+    assert [(edge["i"], edge["j"]) for edge in odometry] == [(k, k + 1) for k in range(len(graph["nodes"]) - 1)]
+    statuses = [closure["status"] for closure in graph["closures"]]
+    assert statuses.count("accepted") == figures["back_end"]["closures_accepted"]
+    for closure in graph["closures"]:
+        if closure["edge"] is not None:
+            edge = graph["edges"][closure["edge"]]
+            assert (edge["i"], edge["j"]) == (closure["anchor"], closure["node"])
+
+
+def _ring(count=200, step=0.1):
+    """Poses around a circle: node k at angle 2 pi k / count."""
+    turn = 2 * np.pi / count
+    poses = [np.zeros(3)]
+    for _ in range(count):
+        poses.append(se2.compose(poses[-1], [step, 0.0, turn]))
+    return np.array(poses)
+
+
+def test_optimizer_closes_a_drifted_ring_and_shrugs_off_a_false_closure():
+    truth = _ring()
+    rng = np.random.default_rng(3)
+    graph = PoseGraph(cauchy_scale=3.0)
+    drifted = [truth[0]]
+    information = np.diag([0.01 ** -2, 0.01 ** -2, np.radians(0.5) ** -2])
+    for k in range(1, len(truth)):
+        # a bias (the odometry's scale and yaw errors) and noise, both within the edges' stated sigma
+        step = (se2.between(truth[k - 1], truth[k]) + np.array([0.003, 0.0, np.radians(0.15)])
+                + rng.normal(0, [0.005, 0.005, np.radians(0.25)]))
+        drifted.append(se2.compose(drifted[-1], step))
+    for pose in drifted:
+        graph.add_node(pose)
+    for k in range(1, len(truth)):
+        graph.add_edge(k - 1, k, se2.between(drifted[k - 1], drifted[k]), information)
+    closure = np.diag([0.02 ** -2, 0.02 ** -2, np.radians(1.0) ** -2])
+    for k in (50, 100, 150, 200):
+        graph.add_edge(0, k, se2.between(truth[0], truth[k]), closure, LOOP, robust=True)
+    # a false closure: node 60 "seen" 3 m from where node 20 is
+    false_edge = graph.add_edge(20, 60, [3.0, 0.0, 0.0], closure, LOOP, robust=True)
+    before = np.hypot(*(np.array(drifted)[:, :2] - truth[:, :2]).T).max()
+    report = graph.optimize()
+    assert report.chi2_after < report.chi2_before
+    switched_off = graph.disable_outliers(60.0)
+    assert switched_off == [false_edge]
+    graph.optimize()
+    after = np.hypot(*(graph.poses[:, :2] - truth[:, :2]).T).max()
+    assert before > 1.0 and after < 0.15
+
+
+def test_optimizer_jacobians_match_finite_differences():
+    rng = np.random.default_rng(0)
+    graph = PoseGraph()
+    for pose in rng.normal(size=(2, 3)):
+        graph.add_node(pose)
+    graph.add_edge(0, 1, rng.normal(size=3), np.eye(3))
+    error, jacobian_i, jacobian_j = graph._errors(graph.poses)
+    numeric = np.zeros((3, 6))
+    for k in range(6):
+        moved = graph.poses.copy()
+        moved.reshape(-1)[k] += 1e-7
+        numeric[:, k] = (graph._errors(moved)[0] - error)[0] / 1e-7
+    np.testing.assert_allclose(numeric, np.hstack([jacobian_i[0], jacobian_j[0]]), atol=1e-5)
