@@ -202,6 +202,8 @@ def _build_parser() -> argparse.ArgumentParser:
     mapping.add_argument("--bag", default=None, metavar="DIR",
                          help="also write a ROS 2 bag (MCAP) of the mapping run there: /estimate the front end's "
                               "poses, /map the map built (a new folder: never overwritten)")
+    mapping.add_argument("--rrd", default=None, metavar="FILE",
+                         help="write a rerun recording of the pose graph as it grows: nodes, loop closures, the map")
     mapping.add_argument("--no-progress", action="store_true")
     mapping.add_argument("--log", default=None, metavar="SOURCE",
                          help="map a recorded log (CARMEN .log/.gz/.xz, ROS 1 .bag, ROS 2 bag folder) instead of a "
@@ -461,7 +463,9 @@ def _cmd_map(args) -> int:
     from duckiesim.mapmaker import build_map
 
     config = _run_config(args, MAP_DEFAULTS)
-    paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml"), "--out")
+    paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml", ".graph.json"), "--out")
+    if args.rrd:
+        paths.check_out_file(args.rrd, "--rrd")
     if args.bag:
         from duckiesim.bagwriter import check_bag_path
 
@@ -479,7 +483,8 @@ def _cmd_map(args) -> int:
         raise
     try:
         figures = build_map(config, Path(args.out), progress=not (args.no_progress or config.teleop), driver=driver,
-                            realtime=config.teleop, bag=Path(args.bag) if args.bag else None)
+                            realtime=config.teleop, bag=Path(args.bag) if args.bag else None,
+                            rrd=Path(args.rrd) if args.rrd else None)
     finally:
         if driver is not None:
             driver.close()
@@ -516,13 +521,16 @@ def _cmd_map_log(args) -> int:
         "source": args.log, "poses": args.poses, "scans": args.scans or "all", "relations": args.relations,
         "log_options": topics, **{key: getattr(args, key) for key in ("first_scans", "every")
                                   if getattr(args, key) is not None}}, "map --log")
-    prefix = paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml"), "--out")
+    prefix = paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml", ".graph.json"),
+                                "--out")
+    if args.rrd:
+        paths.check_out_file(args.rrd, "--rrd")
     if args.bag:
         from duckiesim.bagwriter import check_bag_path
 
         check_bag_path(args.bag)
     figures = build_log_map(options, mapping, prefix, progress=not args.no_progress,
-                            bag=Path(args.bag) if args.bag else None)
+                            bag=Path(args.bag) if args.bag else None, rrd=Path(args.rrd) if args.rrd else None)
     spread = figures["surface_points_stddev_m"]
     print(f"map {args.out}.pgm/.yaml from {figures['scans_used']} of {figures['scans_considered']} scans "
           f"({figures['scans_without_pose']} without a pose, {figures['scans_left_out']} left out by --scans); "

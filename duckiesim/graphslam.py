@@ -92,6 +92,10 @@ class GraphSlam:
         self.search_seconds = 0.0
         self.searches = 0
         self.front_end_seconds = 0.0
+        # called with this object when the graph grew by ``listen_every_nodes`` nodes or was
+        # optimized (a recording of the graph as it grows: viz.GraphRecording)
+        self.listener = None
+        self.listen_every_nodes = 10
 
     # --- per scan ---------------------------------------------------------------------------
 
@@ -129,7 +133,7 @@ class GraphSlam:
     def _chained(self) -> np.ndarray:
         chained = [self.graph.pose(0)] if len(self.graph) else []
         for edge in self.graph.edges():
-            if edge["kind"] == ODOMETRY:
+            if edge["kind"] == ODOMETRY:  # node k's edge from k - 1, in order
                 chained.append(se2.compose(chained[edge["i"]], edge["z"]))
         return np.array(chained).reshape(-1, 3)
 
@@ -154,6 +158,8 @@ class GraphSlam:
         self.submaps[-1].members.append(node)
         if self.config.enabled and node % self.config.closure_every_nodes == 0:
             self._try_closures(node)
+        if self.listener is not None and node % self.listen_every_nodes == 0:
+            self.listener(self)
 
     def _edge_information(self) -> np.ndarray:
         information = self.front_end.information
@@ -344,6 +350,8 @@ class GraphSlam:
         self.optimizations += 1
         self.optimization_seconds += time.perf_counter() - began
         self._reanchor()
+        if self.listener is not None:
+            self.listener(self)
 
     def _reanchor(self) -> None:
         """The front end continues from the moved graph: its current pose through the last node,
@@ -356,6 +364,16 @@ class GraphSlam:
         self.front_end.reanchor(se2.compose(poses[last], since_last), [poses[k] for k in nodes])
         for k in range(len(self._node_front_end_pose)):  # the front end's frame is now the graph's
             self._node_front_end_pose[k] = poses[k].copy()
+
+    def loop_edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 2) node pairs of the loop closures added, and (K,) whether each is still enabled."""
+        i, j, kind, enabled = self.graph.edge_table()
+        loop = kind == LOOP
+        return np.column_stack([i[loop], j[loop]]).reshape(-1, 2), enabled[loop]
+
+    def latest_scan_in_map(self) -> np.ndarray:
+        node = len(self.graph) - 1
+        return se2.transform_points(se2.compose(self.graph.pose(node), self.base_T_laser), self._node_points[node])
 
     # --- reporting --------------------------------------------------------------------------
 

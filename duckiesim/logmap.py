@@ -133,11 +133,12 @@ def surface_spread(grid: OccupancyGrid, hits_map: np.ndarray, laser_noise_stddev
 
 
 def build_log_map(options: LogMapOptions, mapping: MappingConfig, prefix: Path | None,
-                  progress: bool = True, bag: Path | None = None) -> dict:
+                  progress: bool = True, bag: Path | None = None, rrd: Path | None = None) -> dict:
     """Read the log (and the reference), check what they give (a reference that covers none of the
     scans is an error, before any file), build the grid and write PREFIX.*; returns the figures.
     ``bag``: a ROS 2 bag of the scans the map took (bagwriter), at the poses that placed them
-    (``/estimate``, covariance 0), with the map built (``/map``), written once the map is whole."""
+    (``/estimate``, covariance 0), with the map built (``/map``), written once the map is whole.
+    ``rrd``: a rerun recording of the pose graph as it grows (front end only; viz.GraphRecording)."""
     from tqdm import tqdm
 
     from duckiesim.logs import open_log
@@ -169,6 +170,11 @@ def build_log_map(options: LogMapOptions, mapping: MappingConfig, prefix: Path |
     front_end = None if reference is not None else GraphSlam(
         sensor.base_T_laser, log.odom_T_base[selected[0]], config.front_end, config.back_end,
         float(np.median(np.abs(np.diff(sensor.angles)))) if sensor.beams > 1 else np.radians(1.0))
+    graph_recording = None
+    if rrd is not None and front_end is not None:
+        from duckiesim.viz import record_graph_slam
+
+        graph_recording = record_graph_slam(front_end, rrd)
     began = time.perf_counter()
     used_scans, used_poses, hits = [], [], []
     interrupted = False
@@ -242,6 +248,10 @@ def build_log_map(options: LogMapOptions, mapping: MappingConfig, prefix: Path |
             figures["relations"] = relation_errors(stamps, used_poses, load_relations(options.relations)).summary()
         if bag is not None:
             _write_bag(bag, log, sensor, np.array(used_scans), used_poses, grid)
+        if graph_recording is not None:
+            from duckiesim.viz import finish_graph_recording
+
+            finish_graph_recording(graph_recording, front_end, grid)
         if prefix is not None:
             prefix = Path(prefix)
             save_map(grid, prefix)

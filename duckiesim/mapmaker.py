@@ -154,16 +154,22 @@ class _MapBuilder:
 
 
 def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True, driver=None,
-              realtime: bool = False, bag: Path | None = None) -> dict:
+              realtime: bool = False, bag: Path | None = None, rrd: Path | None = None) -> dict:
     """Drive ``run_config``'s world (its ``mapping`` section says how to map) through the run loop,
     build the grid and measure it; writes PREFIX.pgm/.yaml/.tum/.json/.config.yaml. ``bag``: a
-    ROS 2 bag of the run (bagwriter: ``/estimate`` the front end's poses, ``/map`` the map built)."""
+    ROS 2 bag of the run (bagwriter: ``/estimate`` the front end's poses, ``/map`` the map built);
+    ``rrd``: a rerun recording of the pose graph as it grows (viz.GraphRecording)."""
     map_config = run_config.mapping
     run_config = dataclasses.replace(run_config, localizer="none")
     setup = prepare(run_config, driver)
     check_returns(run_config, setup.robot.laser, map_config)
     builder = _MapBuilder(setup, map_config)
     recorder, on_step = None, builder
+    graph_recording = None
+    if rrd is not None and map_config.poses == "slam":
+        from duckiesim.viz import record_graph_slam
+
+        graph_recording = record_graph_slam(builder.slam, rrd)
     if bag is not None:
         from duckiesim import bagwriter
 
@@ -178,7 +184,8 @@ def build_map(run_config: RunConfig, prefix: Path | None, progress: bool = True,
     try:
         log, interrupted, wall = execute(setup, progress=progress, realtime=realtime, on_step=on_step)
         with interrupts.deferred() as stop:  # a signal now marks the map interrupted, and costs no file
-            figures = _finish(setup, builder, map_config, run_config, prefix, interrupted, wall, stop, recorder)
+            figures = _finish(setup, builder, map_config, run_config, prefix, interrupted, wall, stop, recorder,
+                              graph_recording)
     except KeyboardInterrupt:
         if recorder is not None:
             recorder.close()
@@ -214,7 +221,7 @@ def _closures_against_truth(slam, stamps, truth: np.ndarray) -> dict:
 
 
 def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: RunConfig, prefix: Path | None,
-            interrupted: bool, wall: float, stop: interrupts.Stop, recorder=None) -> dict:
+            interrupted: bool, wall: float, stop: interrupts.Stop, recorder=None, graph_recording=None) -> dict:
     if not builder.stamps:
         raise ConfigError(f"map: the run ended before the first scan it would use "
                           f"(duration {run_config.duration:g} s)")
@@ -226,6 +233,10 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
     if recorder is not None:  # the map built, at the last scan the grid took; the bag closed whole
         recorder.write_map(grid, stamps[-1])
         recorder.close()
+    if graph_recording is not None:
+        from duckiesim.viz import finish_graph_recording
+
+        finish_graph_recording(graph_recording, slam, grid)
     polygons, circles = obstacle_shapes(setup.world.obstacles)
     from duckiesim.maps import sample_surface_points
 

@@ -102,6 +102,11 @@ class PoseGraph:
                 for i, j, z, kind, robust, enabled in zip(self._edges_i, self._edges_j, self._edges_z,
                                                           self._edges_kind, self._edges_robust, self._edges_enabled)]
 
+    def edge_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(E,) i, j, kind and enabled of every edge, as arrays."""
+        return (np.array(self._edges_i, dtype=np.int64), np.array(self._edges_j, dtype=np.int64),
+                np.array(self._edges_kind, dtype=object), np.array(self._edges_enabled, dtype=bool))
+
     def edge_chi2(self) -> np.ndarray:
         """(E,) each edge's chi^2 at the current poses (disabled edges too)."""
         if not self._edges_i:

@@ -317,3 +317,68 @@ class RerunViz:
             logging.getLogger(__name__).warning("the rerun viewer went away before the end of the run (%s)",
                                                 str(error).splitlines()[0])
         self.stream.disconnect()
+
+
+class GraphRecording:
+    """A mapping run's pose graph in a rerun recording as it grows (``duckiesim map --rrd``): on the
+    ``log_time`` timeline (seconds since the first scan), the nodes' path as the graph has them
+    (``graph/nodes``), the current scan at its node (``graph/scan``), accepted loop closures as
+    segments between their two nodes (``graph/closures``, green) and those switched off
+    (``graph/closures_off``, red), each time the graph changes; the map built, at the end
+    (``graph/map``: its occupied cells)."""
+
+    def __init__(self, rrd_path: Path, application_id: str = "duckiesim-map"):
+        import rerun as rr
+
+        self.rr = rr
+        Path(rrd_path).parent.mkdir(parents=True, exist_ok=True)
+        self.stream = rr.RecordingStream(application_id)
+        self.stream.save(str(rrd_path))
+        self.stream.log("graph", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)  # y up in the 2D view
+        self._first_stamp: float | None = None
+
+    def log_graph(self, stamp: float, node_poses: np.ndarray, closures: np.ndarray, enabled: np.ndarray,
+                  scan_points_map: np.ndarray | None = None) -> None:
+        """``closures`` (K, 2) node pairs, ``enabled`` (K,) whether each is still in the graph."""
+        rr, stream = self.rr, self.stream
+        if self._first_stamp is None:
+            self._first_stamp = float(stamp)
+        stream.set_time("log_time", duration=float(stamp) - self._first_stamp)
+        stream.log("graph/nodes", rr.LineStrips2D([node_poses[:, :2]], colors=[_ESTIMATE], radii=0.02))
+        for path, chosen, color in (("graph/closures", enabled, [40, 200, 40]),
+                                    ("graph/closures_off", ~enabled, [230, 60, 60])):
+            pairs = closures[chosen]
+            segments = np.stack([node_poses[pairs[:, 0], :2], node_poses[pairs[:, 1], :2]], axis=1) if len(pairs) \
+                else np.zeros((0, 2, 2))
+            stream.log(path, rr.LineStrips2D(segments, colors=[color], radii=0.01))
+        if scan_points_map is not None:
+            stream.log("graph/scan", rr.Points2D(scan_points_map, colors=[[250, 200, 40]], radii=0.02))
+
+    def log_map(self, occupied_xy: np.ndarray) -> None:
+        self.stream.log("graph/map", self.rr.Points2D(occupied_xy, colors=[[120, 120, 255]], radii=0.02))
+
+    def close(self) -> None:
+        self.stream.flush(timeout_sec=10.0)
+        self.stream.disconnect()
+
+
+def record_graph_slam(slam, rrd_path: Path) -> GraphRecording:
+    """A GraphRecording fed by ``slam`` (graphslam.GraphSlam) as its graph grows; ``finish_graph_recording``
+    closes it with the map."""
+    recording = GraphRecording(rrd_path)
+
+    def listener(graph_slam) -> None:
+        recording.log_graph(graph_slam.node_stamps[-1], graph_slam.graph.poses, *graph_slam.loop_edges(),
+                            graph_slam.latest_scan_in_map())
+
+    slam.listener = listener
+    return recording
+
+
+def finish_graph_recording(recording: GraphRecording, slam, grid) -> None:
+    """The optimized graph and the map, then the file closed."""
+    if len(slam.graph):
+        recording.log_graph(slam.node_stamps[-1], slam.graph.poses, *slam.loop_edges())
+    rows, cols = np.nonzero(grid.occupied)
+    recording.log_map(grid.cell_to_world(rows, cols))
+    recording.close()

@@ -146,3 +146,41 @@ def test_optimizer_jacobians_match_finite_differences():
         moved.reshape(-1)[k] += 1e-7
         numeric[:, k] = (graph._errors(moved)[0] - error)[0] / 1e-7
     np.testing.assert_allclose(numeric, np.hstack([jacobian_i[0], jacobian_j[0]]), atol=1e-5)
+
+
+def test_map_recording_shows_the_graph_and_its_closures_as_they_happen(tmp_path):
+    """`map --rrd`: the nodes' path grows over the log_time timeline, closures appear as segments
+    between the nodes they join, and the map comes last; the recording verifies."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rerun.chunk import RrdReader
+
+    from duckiesim.cli import main
+
+    rrd = tmp_path / "map.rrd"
+    assert main(["map", "--world", "office", "--duration", "100", "--no-progress", "--out", str(tmp_path / "m"),
+                 "--rrd", str(rrd)]) == 0
+    rerun_cli = Path(sys.executable).parent / "rerun"
+    command = [str(rerun_cli)] if rerun_cli.exists() else [shutil.which("rerun")]
+    assert subprocess.run([*command, "rrd", "verify", str(rrd)], capture_output=True).returncode == 0
+    strips: dict[str, list] = {}
+    for chunk in RrdReader(str(rrd)).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        if "LineStrips2D:strips" in batch.schema.names:
+            strips.setdefault(str(chunk.entity_path), []).extend(batch.column("LineStrips2D:strips").to_pylist())
+        if str(chunk.entity_path) == "/graph/map":
+            assert len(batch.column("Points2D:positions").to_pylist()[0]) > 100
+    figures = json.loads((tmp_path / "m.json").read_text())
+    graph = json.loads((tmp_path / "m.graph.json").read_text())
+    nodes = [len(row[0]) for row in strips["/graph/nodes"]]
+    assert nodes == sorted(nodes) and nodes[-1] == figures["back_end"]["nodes"] and len(nodes) > 10
+    closures = [len(row) for row in strips["/graph/closures"]]
+    assert closures[0] == 0 and closures[-1] == figures["back_end"]["closures_accepted"] > 0
+    # the last segments join the nodes the graph file says, at their optimized poses
+    poses = np.array([node["pose"] for node in graph["nodes"]])
+    loops = [edge for edge in graph["edges"] if edge["kind"] == LOOP and edge["enabled"]]
+    np.testing.assert_allclose(np.array(strips["/graph/closures"][-1]),
+                               [[poses[e["i"], :2], poses[e["j"], :2]] for e in loops], atol=1e-4)
