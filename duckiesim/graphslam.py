@@ -66,6 +66,11 @@ class Closure:
     edge: int | None = None
 
 
+# A submap wider than this many times its range has its nodes spread by an odometry jump (a log's
+# glitch), not by driving: it gets no grid (which could be vast).
+SUBMAP_MAX_EXTENT_FACTOR = 6.0
+
+
 class GraphSlam:
     """``step`` every scan in order; ``scan_poses()`` gives them all, optimized."""
 
@@ -101,11 +106,13 @@ class GraphSlam:
 
     def step(self, stamp: float, odom_T_base, points_laser) -> np.ndarray:
         """Register one scan; returns its map_T_base as the graph knows it now."""
+        points_laser = np.asarray(points_laser, dtype=float).reshape(-1, 2)
+        points_laser = points_laser[np.all(np.isfinite(points_laser), axis=1)]
         began = time.perf_counter()
         pose = self.front_end.step(odom_T_base, points_laser)
         self.front_end_seconds += time.perf_counter() - began
         if self.front_end.keyframe or not self._node_front_end_pose:
-            self._add_node(stamp, pose, np.asarray(points_laser, dtype=float))
+            self._add_node(stamp, pose, points_laser)
         node = len(self.graph) - 1
         offset = se2.between(self._node_front_end_pose[node], pose)
         self._scan_node.append(node)
@@ -188,6 +195,9 @@ class GraphSlam:
                               [np.array(laser_poses)[:, :2]])
             margin = 5 * config.submap_resolution_m
             low, high = reach.min(axis=0) - margin, reach.max(axis=0) + margin
+            if np.any(high - low > SUBMAP_MAX_EXTENT_FACTOR * config.submap_range_m):
+                submap.failed = True  # its nodes are spread over an odometry jump: no grid for it
+                return None
             mapper = OccupancyMapper(config.submap_resolution_m, (low[0], low[1], high[0], high[1]))
             for laser_pose, points in zip(laser_poses, clouds):
                 ranges = np.hypot(points[:, 0], points[:, 1])

@@ -184,3 +184,36 @@ def test_map_recording_shows_the_graph_and_its_closures_as_they_happen(tmp_path)
     loops = [edge for edge in graph["edges"] if edge["kind"] == LOOP and edge["enabled"]]
     np.testing.assert_allclose(np.array(strips["/graph/closures"][-1]),
                                [[poses[e["i"], :2], poses[e["j"], :2]] for e in loops], atol=1e-4)
+
+
+def _room_scan(position, angles, half=(3.0, 2.0)):
+    """Points (laser frame, yaw 0) of the walls of a rectangle centred at the origin seen from ``position``."""
+    direction = np.column_stack([np.cos(angles), np.sin(angles)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reach = np.min(np.stack([np.where(direction[:, k] == 0, np.inf,
+                                          (np.sign(direction[:, k]) * half[k] - position[k]) / direction[:, k])
+                                 for k in range(2)]), axis=0)
+    return direction * reach[:, None]
+
+
+def test_graph_slam_takes_empty_scans_and_an_odometry_jump_in_its_stride():
+    from duckiesim.graphslam import GraphSlam
+    from duckiesim.mapping import BackEndConfig, FrontEndConfig
+
+    angles = np.radians(np.arange(-90.0, 90.0, 1.0))
+    slam = GraphSlam(np.zeros(3), np.zeros(3), FrontEndConfig(local_map_keyframes=40),
+                     BackEndConfig(min_separation_nodes=5), np.radians(1.0))
+    for k in range(300):
+        x = -2.0 + 0.013 * (k % 150)  # back and forth along the room
+        odometry = np.array([x + (1e5 if k >= 200 else 0.0), 0.0, 0.0])  # a glitch: 100 km in one step
+        points = np.zeros((0, 2)) if k % 40 == 7 else _room_scan((x, 0.0), angles)
+        if k % 40 == 9:
+            points = np.full_like(points, np.nan)  # a scan with no valid beam
+        slam.step(0.1 * k, odometry, points)
+    slam.finish()
+    poses = slam.scan_poses()
+    assert poses.shape == (300, 3) and np.all(np.isfinite(poses))
+    assert slam.front_end.failed_scans == 16  # the empty and the all-NaN scans, counted
+    assert slam.figures()["nodes"] == len(slam.graph) == len(slam.graph_document()["nodes"])
+    # the scans after the jump are placed 100 km on, where the odometry says (nothing to match there)
+    assert poses[-1, 0] - poses[199, 0] > 9e4
