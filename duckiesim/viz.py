@@ -321,7 +321,8 @@ class RerunViz:
 
 class GraphRecording:
     """A mapping run's pose graph in a rerun recording as it grows (``duckiesim map --rrd``): on the
-    ``log_time`` timeline (seconds since the first scan), the nodes' path as the graph has them
+    ``scan_time`` timeline (seconds since the first scan; rerun keeps ``log_time`` for its own wall
+    clock), the nodes' path as the graph has them
     (``graph/nodes``), the current scan at its node (``graph/scan``), accepted loop closures as
     segments between their two nodes (``graph/closures``, green) and those switched off
     (``graph/closures_off``, red), each time the graph changes; the map built, at the end
@@ -343,7 +344,7 @@ class GraphRecording:
         rr, stream = self.rr, self.stream
         if self._first_stamp is None:
             self._first_stamp = float(stamp)
-        stream.set_time("log_time", duration=float(stamp) - self._first_stamp)
+        stream.set_time("scan_time", duration=float(stamp) - self._first_stamp)
         stream.log("graph/nodes", rr.LineStrips2D([node_poses[:, :2]], colors=[_ESTIMATE], radii=0.02))
         for path, chosen, color in (("graph/closures", enabled, [40, 200, 40]),
                                     ("graph/closures_off", ~enabled, [230, 60, 60])):

@@ -149,7 +149,7 @@ def test_optimizer_jacobians_match_finite_differences():
 
 
 def test_map_recording_shows_the_graph_and_its_closures_as_they_happen(tmp_path):
-    """`map --rrd`: the nodes' path grows over the log_time timeline, closures appear as segments
+    """`map --rrd`: the nodes' path grows over the scan_time timeline, closures appear as segments
     between the nodes they join, and the map comes last; the recording verifies."""
     import shutil
     import subprocess
@@ -167,14 +167,18 @@ def test_map_recording_shows_the_graph_and_its_closures_as_they_happen(tmp_path)
     command = [str(rerun_cli)] if rerun_cli.exists() else [shutil.which("rerun")]
     assert subprocess.run([*command, "rrd", "verify", str(rrd)], capture_output=True).returncode == 0
     strips: dict[str, list] = {}
+    node_times: list = []
     for chunk in RrdReader(str(rrd)).stream().to_chunks():
         batch = chunk.to_record_batch()
+        if str(chunk.entity_path) == "/graph/nodes" and "scan_time" in batch.schema.names:
+            node_times.extend(batch.column("scan_time").to_pylist())
         if "LineStrips2D:strips" in batch.schema.names:
             strips.setdefault(str(chunk.entity_path), []).extend(batch.column("LineStrips2D:strips").to_pylist())
         if str(chunk.entity_path) == "/graph/map":
             assert len(batch.column("Points2D:positions").to_pylist()[0]) > 100
     figures = json.loads((tmp_path / "m.json").read_text())
     graph = json.loads((tmp_path / "m.graph.json").read_text())
+    assert len(node_times) == len(strips["/graph/nodes"]) and node_times == sorted(node_times)
     nodes = [len(row[0]) for row in strips["/graph/nodes"]]
     assert nodes == sorted(nodes) and nodes[-1] == figures["back_end"]["nodes"] and len(nodes) > 10
     closures = [len(row) for row in strips["/graph/closures"]]
