@@ -488,10 +488,15 @@ def _cmd_map(args) -> int:
     finally:
         if driver is not None:
             driver.close()
+    back_end = figures.get("back_end")
+    closures = "" if not back_end else (
+        f" ({back_end['closures_accepted']} loop closures; the front end alone: ATE "
+        f"{100 * back_end['front_end_only_ate_rmse_m']:.2f} cm)")
     print(f"map {args.out}.pgm/.yaml: {figures['occupied_on_surface'] * 100:.1f}% of occupied cells within a cell "
-          f"of a true surface, {figures['surface_covered'] * 100:.1f}% of the seen surface covered; front end "
-          f"drift {100 * figures['front_end_end_drift_m']:.2f} cm at the end (max "
-          f"{100 * figures['front_end_max_error_m']:.2f} cm); {figures['wall_seconds']:.1f} s wall", file=sys.stderr)
+          f"of a true surface, {figures['surface_covered'] * 100:.1f}% of the seen surface covered; the map's poses "
+          f"{100 * figures['front_end_end_drift_m']:.2f} cm off at the end (max "
+          f"{100 * figures['front_end_max_error_m']:.2f} cm, ATE {100 * figures['ate_rmse_m']:.2f} cm){closures}; "
+          f"{figures['wall_seconds']:.1f} s wall", file=sys.stderr)
     return interrupts.exit_status() if figures["interrupted"] else 0
 
 
@@ -535,7 +540,11 @@ def _cmd_map_log(args) -> int:
     print(f"map {args.out}.pgm/.yaml from {figures['scans_used']} of {figures['scans_considered']} scans "
           f"({figures['scans_without_pose']} without a pose, {figures['scans_left_out']} left out by --scans); "
           f"{figures['occupied_cells']} occupied cells of {figures['resolution']:g} m; surface spread "
-          f"{'?' if spread is None else f'{100 * spread:.1f} cm'}; {figures['wall_seconds']:.1f} s wall",
+          f"{'?' if spread is None else f'{100 * spread:.1f} cm'}; {figures['wall_seconds']:.1f} s wall"
+          + (f"; {figures['back_end']['closures_accepted']} loop closures" if figures.get("back_end") else "")
+          + (f"; relations ({figures['relations']['relations_used']}): {figures['relations']['translational_mean_m']:.3f} "
+             f"m, {figures['relations']['rotational_mean_deg']:.2f} deg"
+             if (figures.get("relations") or {}).get("relations_used") else ""),
           file=sys.stderr)
     return interrupts.exit_status() if figures["interrupted"] else 0
 

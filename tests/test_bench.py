@@ -26,8 +26,10 @@ def test_bench_writes_all_figures(tmp_path, capsys):
     assert figures["beams"] == 720
     if "map_intel" not in figures:  # the Intel log's graph SLAM, when the data is there
         assert figures["map_intel_scans"] > 0 and figures["map_intel_over_realtime"] > 0
-        for part in ("scan_matching", "closure_search", "optimization"):
+        for part in ("scan_matching", "closure_search"):
             assert figures[f"map_intel_{part}_us_per_scan"] > 0, part
+        # optimized as closures arrive: the log's first scans may close none
+        assert (figures["map_intel_optimization_us_per_scan"] > 0) == (figures["map_intel_closures_accepted"] > 0)
     out = capsys.readouterr().out
     assert "laser_vs_raw_ratio" in out
     assert figures["global_search_50x30m_s_median"] > 0 and figures["global_search_50x30m_found_share"] > 0
