@@ -8,11 +8,15 @@ submap near where the graph puts it:
 1. **candidates**: finished submaps that ended at least ``min_separation_nodes`` nodes ago and have
    a node within ``search_radius_m`` of the current node's estimate, nearest first;
 2. **search**: the branch-and-bound global search over the submap's grid
-   (``localization/global_search.py``): every yaw, every free place of the submap;
-3. **verification**: the best hypothesis must score ``min_score`` with ``min_inlier_share`` of its
-   points on surfaces, lie within the gate (``gate_m``, ``gate_deg``) of the graph's own prediction,
-   and be clearly ahead of every other place in the submap (``ambiguity_margin``): a submap with
-   two look-alike places proves nothing;
+   (``localization/global_search.py``), restricted to 1.5 x the gate around where the graph puts
+   the node: ``gate_m`` plus ``gate_per_m`` per metre driven since the last accepted closure (the
+   front end's drift), at most ``max_gate_m``, and likewise in yaw;
+3. **verification**: the best hypothesis within the gate, refined point to point against the
+   submap's points (kiss-icp, as the front end registers), must score ``min_score`` with
+   ``min_inlier_share`` of its points on surfaces, and be clearly ahead of every other place found
+   (``ambiguity_margin``): a submap with two look-alike places proves nothing; a match that would
+   move the node by more than ``confirm_free_m`` / ``confirm_free_deg`` waits until a second one,
+   within ``confirm_window_nodes``, implies the same correction;
 4. **edge**: the match becomes a robust (Cauchy) loop edge; the graph is optimized incrementally
    (every ``optimize_every`` closures, or at once when one moves the estimate by more than
    ``optimize_innovation_m``), closures the optimized graph contradicts (chi^2 above
@@ -85,6 +89,7 @@ class GraphSlam:
         self._node_front_end_pose: list[np.ndarray] = []  # each node's pose in the front end's frame
         self._node_points: list[np.ndarray] = []  # each node's scan (laser frame)
         self.node_stamps: list[float] = []
+        self._keyframe_nodes: list[int] = []  # the nodes that are front-end keyframes, in order
         self._scan_node: list[int] = []  # per scan: its node, and its pose from that node
         self._scan_offset: list[np.ndarray] = []
         self.submaps: list[Submap] = []
@@ -112,7 +117,7 @@ class GraphSlam:
         pose = self.front_end.step(odom_T_base, points_laser)
         self.front_end_seconds += time.perf_counter() - began
         if self.front_end.keyframe or not self._node_front_end_pose:
-            self._add_node(stamp, pose, points_laser)
+            self._add_node(stamp, pose, points_laser, self.front_end.keyframe)
         node = len(self.graph) - 1
         offset = se2.between(self._node_front_end_pose[node], pose)
         self._scan_node.append(node)
@@ -146,7 +151,8 @@ class GraphSlam:
 
     # --- nodes and submaps ------------------------------------------------------------------
 
-    def _add_node(self, stamp: float, front_end_pose: np.ndarray, points_laser: np.ndarray) -> None:
+    def _add_node(self, stamp: float, front_end_pose: np.ndarray, points_laser: np.ndarray, keyframe: bool) -> None:
+        """``keyframe``: the scan is in the front end's local map (a first scan without points is not)."""
         if not self._node_front_end_pose:
             node = self.graph.add_node(front_end_pose)
         else:
@@ -155,6 +161,8 @@ class GraphSlam:
             node = self.graph.add_node(se2.compose(self.graph.pose(previous), motion))
             self._driven_since_closure += math.hypot(motion[0], motion[1])
             self.graph.add_edge(previous, node, motion, self._edge_information(), ODOMETRY)
+        if keyframe:
+            self._keyframe_nodes.append(node)
         self._node_front_end_pose.append(np.asarray(front_end_pose, dtype=float).copy())
         self._node_points.append(points_laser)
         self.node_stamps.append(float(stamp))
@@ -369,7 +377,7 @@ class GraphSlam:
         last = len(self.graph) - 1
         since_last = se2.between(self._node_front_end_pose[last], self.front_end.map_T_base)
         window = self.front_end.window_size
-        nodes = list(range(last - window + 1, last + 1))
+        nodes = self._keyframe_nodes[len(self._keyframe_nodes) - window:]
         poses = self.graph.poses
         self.front_end.reanchor(se2.compose(poses[last], since_last), [poses[k] for k in nodes])
         for k in range(len(self._node_front_end_pose)):  # the front end's frame is now the graph's

@@ -7,9 +7,9 @@ keyframes when loops close and re-anchors it (``reanchor``).
 
 from __future__ import annotations
 
-import numpy as np
 from collections import deque
 
+import numpy as np
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
 
