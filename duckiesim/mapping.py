@@ -39,10 +39,12 @@ class FrontEndConfig:
     local_map_keyframes: int = 0
     # what one keyframe-to-keyframe edge of the pose graph is worth: along the directions the scan
     # fixes, and along those only the odometry does (a corridor's axis)
+    # (per edge, a keyframe apart: 0.1 m or 0.1 rad; on the whole Intel log these gave relations of
+    # 0.0286 m and 0.48 deg, against 0.0347 m and 0.51 deg with 0.5 deg, 0.1 m and 3 deg)
     edge_sigma_m: float = 0.02
-    edge_sigma_deg: float = 0.5
-    odometry_sigma_m: float = 0.1
-    odometry_sigma_deg: float = 3.0
+    edge_sigma_deg: float = 0.3
+    odometry_sigma_m: float = 0.03
+    odometry_sigma_deg: float = 1.0
 
     def __post_init__(self):
         for name, low, high in (("max_points_per_voxel", 1, 10_000), ("max_iterations", 1, 10_000),

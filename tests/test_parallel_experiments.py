@@ -161,7 +161,8 @@ def test_a_signal_keeps_the_finished_runs_and_leaves_no_worker_behind(tmp_path, 
     process = subprocess.run(command, stderr=subprocess.PIPE, text=True, timeout=600)
     assert process.returncode == 0, process.stderr
     kept = f", {finished} kept from before" if finished else ""
-    assert f"{12 - finished} runs{kept} in" in process.stderr
+    missing = 12 - finished
+    assert f"{missing} run{'' if missing == 1 else 's'}{kept} in" in process.stderr
     assert len(json.loads((out / "grid" / "summary.json").read_text())["runs"]) == 12
 
 
