@@ -449,6 +449,9 @@ def _print_summary(result) -> None:
 LOG_MAP_REFUSES = ("world", "start", "trajectory", "teleop", "duration", "seed")  # a world's options, not a log's
 
 
+MAP_OUTPUTS = (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml", ".graph.json")  # PREFIX.<these>
+
+
 def _cmd_map(args) -> int:
     from duckiesim import paths, preflight
 
@@ -463,7 +466,7 @@ def _cmd_map(args) -> int:
     from duckiesim.mapmaker import build_map
 
     config = _run_config(args, MAP_DEFAULTS)
-    paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml", ".graph.json"), "--out")
+    paths.check_prefix(args.out, MAP_OUTPUTS, "--out")
     if args.rrd:
         paths.check_out_file(args.rrd, "--rrd")
     if args.bag:
@@ -526,8 +529,7 @@ def _cmd_map_log(args) -> int:
         "source": args.log, "poses": args.poses, "scans": args.scans or "all", "relations": args.relations,
         "log_options": topics, **{key: getattr(args, key) for key in ("first_scans", "every")
                                   if getattr(args, key) is not None}}, "map --log")
-    prefix = paths.check_prefix(args.out, (".pgm", ".png", ".yaml", ".tum", ".json", ".config.yaml", ".graph.json"),
-                                "--out")
+    prefix = paths.check_prefix(args.out, MAP_OUTPUTS, "--out")
     if args.rrd:
         paths.check_out_file(args.rrd, "--rrd")
     if args.bag:

@@ -28,6 +28,7 @@ Numerical core: no simulator, no viewer.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -70,6 +71,11 @@ class Closure:
     edge: int | None = None
 
 
+def _closure(node, anchor, anchor_T_base, hypothesis, status: str, edge: int | None = None) -> Closure:
+    return Closure(node, anchor, tuple(float(v) for v in anchor_T_base), float(hypothesis.score),
+                   float(hypothesis.inlier_share), status, edge)
+
+
 # A submap wider than this many times its range has its nodes spread by an odometry jump (a log's
 # glitch), not by driving: it gets no grid (which could be vast).
 SUBMAP_MAX_EXTENT_FACTOR = 6.0
@@ -86,7 +92,8 @@ class GraphSlam:
         self.graph = PoseGraph(back_end.cauchy_scale)
         self._registration = Registration(max_num_iterations=front_end.max_iterations,
                                           convergence_criterion=front_end.convergence, max_num_threads=1)
-        self._node_front_end_pose: list[np.ndarray] = []  # each node's pose in the front end's frame
+        # the last node's pose in the front end's frame (the front end's motion since it places each scan)
+        self._last_node_front_end_pose: np.ndarray | None = None
         self._node_points: list[np.ndarray] = []  # each node's scan (laser frame)
         self.node_stamps: list[float] = []
         self._keyframe_nodes: list[int] = []  # the nodes that are front-end keyframes, in order
@@ -116,10 +123,10 @@ class GraphSlam:
         began = time.perf_counter()
         pose = self.front_end.step(odom_T_base, points_laser)
         self.front_end_seconds += time.perf_counter() - began
-        if self.front_end.keyframe or not self._node_front_end_pose:
+        if self.front_end.keyframe or not len(self.graph):
             self._add_node(stamp, pose, points_laser, self.front_end.keyframe)
         node = len(self.graph) - 1
-        offset = se2.between(self._node_front_end_pose[node], pose)
+        offset = se2.between(self._last_node_front_end_pose, pose)
         self._scan_node.append(node)
         self._scan_offset.append(offset)
         return se2.compose(self.graph.pose(node), offset)
@@ -153,17 +160,17 @@ class GraphSlam:
 
     def _add_node(self, stamp: float, front_end_pose: np.ndarray, points_laser: np.ndarray, keyframe: bool) -> None:
         """``keyframe``: the scan is in the front end's local map (a first scan without points is not)."""
-        if not self._node_front_end_pose:
+        if not len(self.graph):
             node = self.graph.add_node(front_end_pose)
         else:
             previous = len(self.graph) - 1
-            motion = se2.between(self._node_front_end_pose[previous], front_end_pose)
+            motion = se2.between(self._last_node_front_end_pose, front_end_pose)
             node = self.graph.add_node(se2.compose(self.graph.pose(previous), motion))
             self._driven_since_closure += math.hypot(motion[0], motion[1])
             self.graph.add_edge(previous, node, motion, self._edge_information(), ODOMETRY)
         if keyframe:
             self._keyframe_nodes.append(node)
-        self._node_front_end_pose.append(np.asarray(front_end_pose, dtype=float).copy())
+        self._last_node_front_end_pose = np.asarray(front_end_pose, dtype=float).copy()
         self._node_points.append(points_laser)
         self.node_stamps.append(float(stamp))
         if not self.submaps or len(self.submaps[-1].members) >= self.config.submap_nodes:
@@ -226,14 +233,14 @@ class GraphSlam:
 
     def _candidates(self, node: int) -> list[Submap]:
         config = self.config
-        position = self.graph.pose(node)[:2]
         poses = self.graph.poses
+        distances = np.hypot(*(poses[:, :2] - poses[node, :2]).T)  # every node's from this one
         found = []
         for submap in self.submaps:
             if (not submap.finished or submap.members[-1] > node - config.min_separation_nodes
                     or node - submap.closed_at < config.submap_cooldown_nodes):
                 continue
-            distance = np.hypot(*(poses[submap.members, :2] - position).T).min()
+            distance = distances[submap.first:submap.members[-1] + 1].min()  # its members are consecutive
             if distance <= config.search_radius_m:
                 found.append((distance, submap.first, submap))
         found.sort(key=lambda item: item[:2])
@@ -328,8 +335,7 @@ class GraphSlam:
         information = np.diag([config.closure_sigma_m ** -2, config.closure_sigma_m ** -2,
                                math.radians(config.closure_sigma_deg) ** -2])
         edge = self.graph.add_edge(anchor, node, anchor_T_base, information, LOOP, robust=True)
-        closure = Closure(node, anchor, tuple(float(v) for v in anchor_T_base), float(hypothesis.score),
-                          float(hypothesis.inlier_share), "accepted", edge)
+        closure = _closure(node, anchor, anchor_T_base, hypothesis, "accepted", edge)
         if record is None:
             self.closures.append(closure)
         else:
@@ -347,9 +353,8 @@ class GraphSlam:
         # a registration that wandered off (a few cm is its job) keeps the search's pose
         return refined if math.hypot(moved[0], moved[1]) < 0.2 and abs(moved[2]) < math.radians(5) else anchor_T_base
 
-    def _record(self, node, anchor, anchor_T_base, hypothesis, status, edge=None) -> None:
-        self.closures.append(Closure(node, anchor, tuple(float(v) for v in anchor_T_base), float(hypothesis.score),
-                                     float(hypothesis.inlier_share), status, edge))
+    def _record(self, node, anchor, anchor_T_base, hypothesis, status) -> None:
+        self.closures.append(_closure(node, anchor, anchor_T_base, hypothesis, status))
 
     def _optimize(self) -> None:
         began = time.perf_counter()
@@ -359,8 +364,7 @@ class GraphSlam:
         if switched_off:
             for k, closure in enumerate(self.closures):
                 if closure.edge in switched_off:
-                    self.closures[k] = Closure(closure.node, closure.anchor, closure.anchor_T_base, closure.score,
-                                               closure.inlier_share, "switched off", closure.edge)
+                    self.closures[k] = dataclasses.replace(closure, status="switched off")
             for node, pose in enumerate(before):
                 self.graph.set_pose(node, pose)
             self.graph.optimize()
@@ -375,13 +379,12 @@ class GraphSlam:
         """The front end continues from the moved graph: its current pose through the last node,
         its local map from the window's keyframes (the last nodes) where they now are."""
         last = len(self.graph) - 1
-        since_last = se2.between(self._node_front_end_pose[last], self.front_end.map_T_base)
+        since_last = se2.between(self._last_node_front_end_pose, self.front_end.map_T_base)
         window = self.front_end.window_size
         nodes = self._keyframe_nodes[len(self._keyframe_nodes) - window:]
         poses = self.graph.poses
         self.front_end.reanchor(se2.compose(poses[last], since_last), [poses[k] for k in nodes])
-        for k in range(len(self._node_front_end_pose)):  # the front end's frame is now the graph's
-            self._node_front_end_pose[k] = poses[k].copy()
+        self._last_node_front_end_pose = poses[last].copy()  # the front end's frame is now the graph's
 
     def loop_edges(self) -> tuple[np.ndarray, np.ndarray]:
         """(K, 2) node pairs of the loop closures added, and (K,) whether each is still enabled."""

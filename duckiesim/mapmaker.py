@@ -273,6 +273,7 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
         # the estimate as it was when each scan came (before later closures moved it)
         "live_ate_rmse_m": float(np.sqrt(np.mean(live_errors ** 2))),
         "live_max_error_m": float(live_errors.max()),
+        # graph SLAM's whole step (front end, closure search, optimization); back_end splits it
         "front_end_us_per_scan": 1e6 * front_end_seconds / len(stamps),
         "grid_update_us_per_scan": 1e6 * grid_seconds / len(stamps),
         "front_end_failed_scans": slam.front_end.failed_scans,

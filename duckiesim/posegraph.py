@@ -36,7 +36,6 @@ class OptimizationReport:
     chi2_before: float
     chi2_after: float
     seconds: float
-    disabled_edges: int = 0
 
 
 class PoseGraph:

@@ -46,8 +46,8 @@ class ScanMatchingFrontEnd:
         self._window: deque = deque(maxlen=config.local_map_keyframes or None)
         self.failed_scans = 0
         self.keyframe = False  # whether the last scan became a keyframe
-        # information (x, y, yaw in the base frame) the last scan's registration carried; the
-        # odometry's alone where the scan fixed nothing
+        # information (x, y, yaw in the laser frame) the last scan's registration carried, the
+        # odometry's where the scan fixed nothing; zero when it was not registered
         self.information = np.zeros((3, 3))
 
     def step(self, odom_T_base: np.ndarray, points_laser: np.ndarray) -> np.ndarray:
@@ -88,15 +88,12 @@ class ScanMatchingFrontEnd:
         self._map.clear()
         self._map.add_points(xyz(np.vstack([se2.transform_points(pose, points) for pose, points in self._window])))
 
-    def reanchor(self, map_T_base: np.ndarray, keyframe_poses: list[np.ndarray] | None = None) -> None:
+    def reanchor(self, map_T_base: np.ndarray, keyframe_poses: list[np.ndarray]) -> None:
         """The back end moved things: the robot is now at ``map_T_base`` and the local map's
         keyframes (oldest first, base poses) at ``keyframe_poses``."""
-        moved = se2.between(self.map_T_base, np.asarray(map_T_base, dtype=float))
         self.map_T_base = np.asarray(map_T_base, dtype=float).copy()
-        if self._last_keyframe is not None:
-            self._last_keyframe = se2.compose(self._last_keyframe, moved) if keyframe_poses is None else \
-                np.asarray(keyframe_poses[-1], dtype=float).copy()
-        if keyframe_poses is not None:
+        if keyframe_poses:
+            self._last_keyframe = np.asarray(keyframe_poses[-1], dtype=float).copy()
             for entry, pose in zip(self._window, keyframe_poses):
                 entry[0] = se2.compose(pose, self.base_T_laser)
             self._rebuild_map()
