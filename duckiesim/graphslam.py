@@ -51,6 +51,8 @@ class Submap:
 
     first: int
     members: list[int] = field(default_factory=list)
+    # the members' poses in the first node's frame, as its grid was built from them
+    member_poses: np.ndarray | None = None
     search: GlobalSearch | None = None
     points: VoxelHashMap | None = None  # its scans' points, for the point-level refinement
     finished: bool = False
@@ -124,9 +126,13 @@ class GraphSlam:
         pose = self.front_end.step(odom_T_base, points_laser)
         self.front_end_seconds += time.perf_counter() - began
         if self.front_end.keyframe or not len(self.graph):
+            # the scan is the node: no offset (a closure it triggers may re-anchor the front end,
+            # whose earlier frame ``pose`` is in)
             self._add_node(stamp, pose, points_laser, self.front_end.keyframe)
+            offset = np.zeros(3)
+        else:
+            offset = se2.between(self._last_node_front_end_pose, pose)
         node = len(self.graph) - 1
-        offset = se2.between(self._last_node_front_end_pose, pose)
         self._scan_node.append(node)
         self._scan_offset.append(offset)
         return se2.compose(self.graph.pose(node), offset)
@@ -200,8 +206,9 @@ class GraphSlam:
             config = self.config
             anchor = self.graph.pose(submap.first)
             laser_poses, clouds = [], []
-            for member in submap.members:
-                laser_pose = se2.compose(se2.between(anchor, self.graph.pose(member)), self.base_T_laser)
+            submap.member_poses = np.array([se2.between(anchor, self.graph.pose(member)) for member in submap.members])
+            for member, member_pose in zip(submap.members, submap.member_poses):
+                laser_pose = se2.compose(member_pose, self.base_T_laser)
                 points = self._node_points[member]
                 points = points[np.hypot(points[:, 0], points[:, 1]) <= config.submap_range_m]
                 laser_poses.append(laser_pose)
@@ -284,6 +291,10 @@ class GraphSlam:
             # the search's pose is as good as its grid (its walls sit on cell faces, up to half a
             # cell off the true surfaces): the point-level registration the front end uses finishes it
             anchor_T_base = self._refine(submap, points, anchor_T_base)
+            # the match is tied to the member it lies nearest: a submap bent by the front end's
+            # drift then misplaces it by the bend near that node, not by the bend over the submap
+            anchor, anchor_T_base = self._nearest_member(submap, anchor_T_base)
+            predicted = se2.between(self.graph.pose(anchor), self.graph.pose(node))
             rivals = [h for h in hypotheses if h is not best and h.score >= best.score - config.ambiguity_margin]
             if best.score < config.min_score or best.inlier_share < config.min_inlier_share:
                 self._record(node, anchor, anchor_T_base, best, "rejected: weak match")
@@ -342,6 +353,12 @@ class GraphSlam:
             self.closures[record] = closure
         submap.closed_at, self._driven_since_closure = node, 0.0
         self._unoptimized += 1
+
+    @staticmethod
+    def _nearest_member(submap: Submap, first_T_base: np.ndarray) -> tuple[int, np.ndarray]:
+        """The submap member nearest a pose in the submap's frame, and the pose seen from it."""
+        nearest = int(np.argmin(np.hypot(*(submap.member_poses[:, :2] - first_T_base[:2]).T)))
+        return submap.members[nearest], se2.between(submap.member_poses[nearest], first_T_base)
 
     def _refine(self, submap: Submap, points_laser: np.ndarray, anchor_T_base: np.ndarray) -> np.ndarray:
         fe = self.front_end.config

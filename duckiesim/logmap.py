@@ -239,6 +239,8 @@ def build_log_map(options: LogMapOptions, mapping: MappingConfig, prefix: Path |
             "surface_points_stddev_source": "the mapped returns' point-to-line spread about the map, less the "
                                             "laser's noise (no true geometry)",
             "front_end_failed_scans": front_end.front_end.failed_scans if front_end is not None else None,
+            "front_end_rejected_registrations":
+                front_end.front_end.rejected_registrations if front_end is not None else None,
             **({"back_end": front_end.figures()} if front_end is not None else {}),
             "wall_seconds": time.perf_counter() - began,
         })

@@ -277,6 +277,7 @@ def _finish(setup, builder: _MapBuilder, map_config: MappingConfig, run_config: 
         "front_end_us_per_scan": 1e6 * front_end_seconds / len(stamps),
         "grid_update_us_per_scan": 1e6 * grid_seconds / len(stamps),
         "front_end_failed_scans": slam.front_end.failed_scans,
+        "front_end_rejected_registrations": slam.front_end.rejected_registrations,
         "back_end": None if map_config.poses != "slam" else {
             **slam.figures(),
             "front_end_only_ate_rmse_m": float(np.sqrt(np.mean(np.sum(

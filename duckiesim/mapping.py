@@ -34,6 +34,15 @@ class FrontEndConfig:
     # 720-beam 180-degree laser, 2 of a 1-degree SICK)
     normal_window_deg: float = 2.0
     normal_baseline_m: tuple[float, float] = (0.08, 0.5)  # ... if this far apart: one surface
+    # before registering, the scan is turned to the yaw within this of the odometry's (steps of
+    # the step) where it best overlays the local map, its points scored within 3 sigma of the
+    # map's (0: no search; a wheel odometry 2-7 deg off between two scans needs it)
+    yaw_search_deg: float = 6.0
+    yaw_search_step_deg: float = 0.5
+    yaw_search_sigma_m: float = 0.05
+    # a Gaussian prior on the turn, about the odometry's yaw: this wide, or twice the odometry's
+    # recent yaw error per scan if wider
+    yaw_search_prior_deg: float = 6.0
     # the scans are registered against the last this many keyframes (0: all; a log's default is 40,
     # see logmap.LOG_LOCAL_MAP_KEYFRAMES)
     local_map_keyframes: int = 0
@@ -54,11 +63,18 @@ class FrontEndConfig:
                 raise ConfigError(f"mapping.front_end.{name} must be an integer in [{low}, {high:,}], not {value!r}")
         for name in ("voxel_size_m", "max_correspondence_m", "kernel_m2", "convergence", "scan_voxel_m",
                      "keyframe_distance_m", "keyframe_angle_rad", "min_relative_information", "normal_window_deg",
-                     "edge_sigma_m", "edge_sigma_deg", "odometry_sigma_m", "odometry_sigma_deg", *(
+                     "edge_sigma_m", "edge_sigma_deg", "odometry_sigma_m", "odometry_sigma_deg",
+                     "yaw_search_step_deg", "yaw_search_sigma_m", "yaw_search_prior_deg", *(
                          f"normal_baseline_m[{i}]" for i in range(2))):
             value = self.normal_baseline_m[int(name[-2])] if name.startswith("normal_baseline") else getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"mapping.front_end.{name} must be a positive number, not {value!r}")
+        if (isinstance(self.yaw_search_deg, bool) or not isinstance(self.yaw_search_deg, (int, float))
+                or not 0 <= self.yaw_search_deg <= 45):
+            raise ConfigError(f"mapping.front_end.yaw_search_deg must be in [0, 45], not {self.yaw_search_deg!r}")
+        if self.yaw_search_deg / self.yaw_search_step_deg > 500:
+            raise ConfigError(f"mapping.front_end.yaw_search_deg / yaw_search_step_deg: at most 1,001 yaws are tried "
+                              f"per scan, not {2 * int(self.yaw_search_deg / self.yaw_search_step_deg) + 1:,}")
         if not self.normal_baseline_m[0] < self.normal_baseline_m[1]:
             raise ConfigError("mapping.front_end.normal_baseline_m must be (shortest, longest) with shortest < longest")
 

@@ -7,10 +7,12 @@ keyframes when loops close and re-anchors it (``reanchor``).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
+from scipy.spatial import cKDTree
 from kiss_icp.registration import Registration
 
 from duckiesim import se2
@@ -29,6 +31,12 @@ def xyz(points_xy: np.ndarray) -> np.ndarray:
     return np.column_stack([points_xy, np.zeros(len(points_xy))])
 
 
+# the yaw search scores at most this many of the scan's points (spread along it)
+YAW_SEARCH_POINTS = 150
+# the odometry's recent yaw error is averaged over about this many scans
+ODOMETRY_ERROR_SCANS = 50
+
+
 class ScanMatchingFrontEnd:
     def __init__(self, base_T_laser: np.ndarray, start_map_T_base: np.ndarray, config: FrontEndConfig = FrontEndConfig(),
                  beam_increment_rad: float = np.radians(0.25)):
@@ -44,7 +52,16 @@ class ScanMatchingFrontEnd:
         self._last_keyframe: np.ndarray | None = None
         # the local map's keyframes: [map_T_laser, points_laser], newest last
         self._window: deque = deque(maxlen=config.local_map_keyframes or None)
+        self._map_tree: cKDTree | None = None  # the local map's points, for the yaw search; None: stale
+        # the yaw offsets the search tries about the odometry's, nearest first (0 wins a tie)
+        half = int(np.floor(config.yaw_search_deg / config.yaw_search_step_deg + 1e-9))
+        offsets = np.radians(config.yaw_search_step_deg) * np.arange(-half, half + 1)
+        self._yaw_offsets = offsets[np.argsort(np.abs(offsets), kind="stable")]
+        # mean square of the odometry's yaw error per scan, as the registrations found it lately: the
+        # prior on the search's turn widens for an odometry that has been degrees off
+        self._odometry_yaw_error_ms = 0.0
         self.failed_scans = 0
+        self.rejected_registrations = 0  # registrations that slid off, the guess kept instead
         self.keyframe = False  # whether the last scan became a keyframe
         # information (x, y, yaw in the laser frame) the last scan's registration carried, the
         # odometry's where the scan fixed nothing; zero when it was not registered
@@ -62,12 +79,22 @@ class ScanMatchingFrontEnd:
             return self.map_T_base.copy()
         guess = se2.compose(self.map_T_base, self.base_T_laser)
         if not self._map.empty():
-            aligned = self._registration.align_points_to_map(xyz(voxel_thin(points_laser, config.scan_voxel_m)),
+            thinned = voxel_thin(points_laser, config.scan_voxel_m)
+            odometry_yaw = guess[2]
+            guess = self._search_yaw(guess, thinned)
+            aligned = self._registration.align_points_to_map(xyz(thinned),
                                                              self._map, se2.to_matrix4(guess),
                                                              config.max_correspondence_m, config.kernel_m2)
-            map_T_laser = self._keep_odometry_where_unconstrained(guess, se2.from_matrix(np.asarray(aligned)),
-                                                                   points_laser)
+            aligned = se2.from_matrix(np.asarray(aligned))
+            moved = se2.between(guess, aligned)
+            if math.hypot(moved[0], moved[1]) > config.max_correspondence_m:
+                # it slid farther than any correspondence it had reached: along a look-alike, not onto a match
+                self.rejected_registrations += 1
+                aligned = guess
+            map_T_laser = self._keep_odometry_where_unconstrained(guess, aligned, points_laser)
             self.map_T_base = se2.compose(map_T_laser, se2.inverse(self.base_T_laser))
+            yaw_error = se2.wrap_angle(map_T_laser[2] - odometry_yaw)
+            self._odometry_yaw_error_ms += (yaw_error ** 2 - self._odometry_yaw_error_ms) / ODOMETRY_ERROR_SCANS
         else:
             map_T_laser = guess
         if self._is_keyframe():
@@ -76,6 +103,30 @@ class ScanMatchingFrontEnd:
             self.keyframe = True
         return self.map_T_base.copy()
 
+    def _search_yaw(self, guess: np.ndarray, points_laser: np.ndarray) -> np.ndarray:
+        """The guess turned to the yaw, within ``yaw_search_deg`` of the odometry's, at which the
+        scan best overlays the local map (a correlative search, as Cartographer's real-time
+        scan matcher or Olson's): wheel odometry can be degrees off between two scans, and a
+        robust registration started that far off stays there (its kernel sees no match)."""
+        if len(self._yaw_offsets) < 2:
+            return guess
+        if self._map_tree is None:
+            self._map_tree = cKDTree(np.asarray(self._map.point_cloud())[:, :2])
+        sample = points_laser[::max(1, len(points_laser) // YAW_SEARCH_POINTS)]
+        sigma = self.config.yaw_search_sigma_m
+        yaws = guess[2] + self._yaw_offsets
+        c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+        candidates = np.stack([guess[0] + c * sample[:, 0] - s * sample[:, 1],
+                               guess[1] + s * sample[:, 0] + c * sample[:, 1]], axis=-1)
+        distances, _ = self._map_tree.query(candidates.reshape(-1, 2), distance_upper_bound=3 * sigma)
+        overlap = np.exp(-0.5 * (np.minimum(distances, 3 * sigma) / sigma) ** 2)  # inf: beyond, nothing
+        overlap[~np.isfinite(distances)] = 0.0
+        # the odometry's word as a prior: a turn it did not see must overlay clearly better
+        prior_rad = max(np.radians(self.config.yaw_search_prior_deg), 2.0 * np.sqrt(self._odometry_yaw_error_ms))
+        scores = overlap.reshape(len(yaws), -1).sum(axis=1) * np.exp(-0.5 * (self._yaw_offsets / prior_rad) ** 2)
+        best = self._yaw_offsets[int(np.argmax(scores))]  # the first of equals: the smallest turn
+        return np.array([guess[0], guess[1], se2.wrap_angle(guess[2] + best)])
+
     def _add_keyframe(self, map_T_laser: np.ndarray, points_laser: np.ndarray) -> None:
         full = self._window.maxlen is not None and len(self._window) == self._window.maxlen
         self._window.append([np.asarray(map_T_laser, dtype=float), np.asarray(points_laser, dtype=float)])
@@ -83,10 +134,12 @@ class ScanMatchingFrontEnd:
             self._rebuild_map()
         else:
             self._map.add_points(xyz(se2.transform_points(map_T_laser, points_laser)))
+            self._map_tree = None
 
     def _rebuild_map(self) -> None:
         self._map.clear()
         self._map.add_points(xyz(np.vstack([se2.transform_points(pose, points) for pose, points in self._window])))
+        self._map_tree = None
 
     def reanchor(self, map_T_base: np.ndarray, keyframe_poses: list[np.ndarray]) -> None:
         """The back end moved things: the robot is now at ``map_T_base`` and the local map's
