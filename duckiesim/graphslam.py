@@ -81,6 +81,8 @@ def _closure(node, anchor, anchor_T_base, hypothesis, status: str, edge: int | N
 # A submap wider than this many times its range has its nodes spread by an odometry jump (a log's
 # glitch), not by driving: it gets no grid (which could be vast).
 SUBMAP_MAX_EXTENT_FACTOR = 6.0
+# what a closure says (m, deg) along a direction its scan leaves free: nothing much
+CLOSURE_FREE_SIGMAS = (1.0, 10.0)
 
 
 class GraphSlam:
@@ -195,7 +197,24 @@ class GraphSlam:
             fe = self.front_end.config
             information = np.diag([fe.odometry_sigma_m ** -2, fe.odometry_sigma_m ** -2,
                                    np.radians(fe.odometry_sigma_deg) ** -2])
-        # the front end's information is about the laser; the edge is about the base
+        return self._about_base(information)
+
+    def _closure_information(self, first_T_base: np.ndarray, points_laser: np.ndarray) -> np.ndarray:
+        """A closure's information: its stated precision along the directions the node's scan fixes
+        at the matched pose, next to nothing along those it leaves free (a scan from a doorway into
+        a corridor matches anywhere along it)."""
+        config = self.config
+        fixed = (config.closure_sigma_m, config.closure_sigma_deg)
+        first_T_laser = se2.compose(first_T_base, self.base_T_laser)
+        constraint = self.front_end.constraint_directions(first_T_laser, points_laser)
+        if constraint is None:
+            information = np.diag([fixed[0] ** -2, fixed[0] ** -2, math.radians(fixed[1]) ** -2])
+        else:
+            information = self.front_end.information_along(*constraint, first_T_laser[2], fixed, CLOSURE_FREE_SIGMAS)
+        return self._about_base(information)
+
+    def _about_base(self, information: np.ndarray) -> np.ndarray:
+        """Information over the laser's (x, y, yaw) as information over the base's."""
         laser_T_base = se2.inverse(self.base_T_laser)
         c, s = np.cos(laser_T_base[2]), np.sin(laser_T_base[2])
         rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -291,6 +310,7 @@ class GraphSlam:
             # the search's pose is as good as its grid (its walls sit on cell faces, up to half a
             # cell off the true surfaces): the point-level registration the front end uses finishes it
             anchor_T_base = self._refine(submap, points, anchor_T_base)
+            information = self._closure_information(anchor_T_base, points)
             # the match is tied to the member it lies nearest: a submap bent by the front end's
             # drift then misplaces it by the bend near that node, not by the bend over the submap
             anchor, anchor_T_base = self._nearest_member(submap, anchor_T_base)
@@ -301,10 +321,10 @@ class GraphSlam:
             elif rivals:
                 self._record(node, anchor, anchor_T_base, best, "rejected: ambiguous")
             else:
-                self._consider(node, anchor, anchor_T_base, predicted, best, submap)
+                self._consider(node, anchor, anchor_T_base, predicted, best, information, submap)
 
     def _consider(self, node: int, anchor: int, anchor_T_base: np.ndarray, predicted: np.ndarray, hypothesis,
-                  submap: Submap) -> None:
+                  information: np.ndarray, submap: Submap) -> None:
         """A verified match becomes an edge at once if it agrees with where the graph puts the node
         (``confirm_free_m`` / ``confirm_free_deg``). One that would move the node further waits for a
         second match, found within ``confirm_window_nodes``, that implies the same correction: the
@@ -328,23 +348,21 @@ class GraphSlam:
                         and abs(disagreement[2]) <= math.radians(config.confirm_deg)):
                     confirmed.append(pending)
             if not confirmed:
-                self._pending.append((node, anchor, anchor_T_base, hypothesis, submap, len(self.closures)))
+                self._pending.append((node, anchor, anchor_T_base, hypothesis, information, submap, len(self.closures)))
                 self._record(node, anchor, anchor_T_base, hypothesis, "rejected: unconfirmed")
                 return
         for pending in confirmed:  # the earlier match, now confirmed, becomes an edge too
             self._pending.remove(pending)
             self._add_closure(*pending)
-        self._add_closure(node, anchor, anchor_T_base, hypothesis, submap)
+        self._add_closure(node, anchor, anchor_T_base, hypothesis, information, submap)
         if (self._unoptimized >= config.optimize_every
                 or math.hypot(correction[0], correction[1]) >= config.optimize_innovation_m):
             self._optimize()
 
-    def _add_closure(self, node, anchor, anchor_T_base, hypothesis, submap, record: int | None = None) -> None:
+    def _add_closure(self, node, anchor, anchor_T_base, hypothesis, information, submap,
+                     record: int | None = None) -> None:
         """The match as a robust loop edge; ``record``: the index of its "unconfirmed" record to
         overwrite (a confirmed earlier match), else a new record."""
-        config = self.config
-        information = np.diag([config.closure_sigma_m ** -2, config.closure_sigma_m ** -2,
-                               math.radians(config.closure_sigma_deg) ** -2])
         edge = self.graph.add_edge(anchor, node, anchor_T_base, information, LOOP, robust=True)
         closure = _closure(node, anchor, anchor_T_base, hypothesis, "accepted", edge)
         if record is None:

@@ -113,19 +113,33 @@ class ScanMatchingFrontEnd:
         if self._map_tree is None:
             self._map_tree = cKDTree(np.asarray(self._map.point_cloud())[:, :2])
         sample = points_laser[::max(1, len(points_laser) // YAW_SEARCH_POINTS)]
+        # coarse to fine: every third yaw, then the ones beside the best of those
+        step = np.radians(self.config.yaw_search_step_deg)
+        coarse = self._yaw_offsets[np.round(self._yaw_offsets / step).astype(int) % 3 == 0]
+        scores = self._overlay_scores(guess, sample, coarse)
+        best = coarse[int(np.argmax(scores))]  # the first of equals: the smallest turn
+        fine = self._yaw_offsets[(np.abs(self._yaw_offsets - best) < 2.5 * step) & (self._yaw_offsets != best)]
+        if len(fine):
+            fine_scores = self._overlay_scores(guess, sample, fine)
+            if fine_scores.max() > scores.max():
+                best = fine[int(np.argmax(fine_scores))]
+        return np.array([guess[0], guess[1], se2.wrap_angle(guess[2] + best)])
+
+    def _overlay_scores(self, guess: np.ndarray, sample: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """How well the scan's points overlay the local map at each yaw offset from the guess (a sum
+        of Gaussians of their distances to the map's nearest points), times the odometry's prior."""
         sigma = self.config.yaw_search_sigma_m
-        yaws = guess[2] + self._yaw_offsets
+        yaws = guess[2] + offsets
         c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
         candidates = np.stack([guess[0] + c * sample[:, 0] - s * sample[:, 1],
                                guess[1] + s * sample[:, 0] + c * sample[:, 1]], axis=-1)
         distances, _ = self._map_tree.query(candidates.reshape(-1, 2), distance_upper_bound=3 * sigma)
-        overlap = np.exp(-0.5 * (np.minimum(distances, 3 * sigma) / sigma) ** 2)  # inf: beyond, nothing
-        overlap[~np.isfinite(distances)] = 0.0
+        overlap = np.zeros(distances.shape)
+        near = np.isfinite(distances)  # inf: none within 3 sigma, nothing
+        overlap[near] = np.exp(-0.5 * (distances[near] / sigma) ** 2)
         # the odometry's word as a prior: a turn it did not see must overlay clearly better
         prior_rad = max(np.radians(self.config.yaw_search_prior_deg), 2.0 * np.sqrt(self._odometry_yaw_error_ms))
-        scores = overlap.reshape(len(yaws), -1).sum(axis=1) * np.exp(-0.5 * (self._yaw_offsets / prior_rad) ** 2)
-        best = self._yaw_offsets[int(np.argmax(scores))]  # the first of equals: the smallest turn
-        return np.array([guess[0], guess[1], se2.wrap_angle(guess[2] + best)])
+        return overlap.reshape(len(yaws), -1).sum(axis=1) * np.exp(-0.5 * (offsets / prior_rad) ** 2)
 
     def _add_keyframe(self, map_T_laser: np.ndarray, points_laser: np.ndarray) -> None:
         full = self._window.maxlen is not None and len(self._window) == self._window.maxlen
@@ -164,41 +178,50 @@ class ScanMatchingFrontEnd:
         from neighbouring beams, tells which directions are constrained.
         """
         config = self.config
-        points = se2.transform_points(aligned, points_laser)
-        k = self._normal_beams
-        tangent = points[2 * k:] - points[:-2 * k]
-        length = np.hypot(tangent[:, 0], tangent[:, 1])
-        same = (length > config.normal_baseline_m[0]) & (length < config.normal_baseline_m[1])
-        if same.sum() < config.min_points:
+        constraint = self.constraint_directions(aligned, points_laser)
+        if constraint is None:
             return guess
-        normal = np.column_stack([-tangent[same, 1], tangent[same, 0]]) / length[same, None]
-        lever = points[k:-k][same] - aligned[:2]  # rotation about the laser (yaw in metres at 1 m)
-        jacobian = np.column_stack([normal, normal[:, 1] * lever[:, 0] - normal[:, 0] * lever[:, 1]])
-        values, vectors = np.linalg.eigh(jacobian.T @ jacobian)
-        strong = values >= self.config.min_relative_information * values[-1]
+        vectors, strong = constraint
+        self.information = self.information_along(vectors, strong, aligned[2], (config.edge_sigma_m, config.edge_sigma_deg),
+                                                  (config.odometry_sigma_m, config.odometry_sigma_deg))
         constrained = vectors[:, strong]
-        self.information = self._edge_information(vectors, strong, aligned[2])
         correction = aligned - guess
         correction[2] = se2.wrap_angle(correction[2])
         kept = constrained @ (constrained.T @ correction)
         return np.array([guess[0] + kept[0], guess[1] + kept[1], se2.wrap_angle(guess[2] + kept[2])])
 
-    def _edge_information(self, vectors: np.ndarray, strong: np.ndarray, map_yaw: float) -> np.ndarray:
-        """What this registration tells, as information over (x, y, yaw) in the laser frame: the
-        front end's stated precision (``edge_sigma_m``, ``edge_sigma_deg``) along the directions
-        the scan fixes, the odometry's (``odometry_sigma_m``, ``odometry_sigma_deg``) along those it
-        leaves to the odometry (a corridor's axis)."""
+    def constraint_directions(self, map_T_laser: np.ndarray, points_laser: np.ndarray):
+        """The scan's point-to-line analysis at ``map_T_laser``: the eigenvectors (columns, over map
+        x, y and yaw in metres at 1 m) and which of them the scan's surfaces fix; None when too few
+        returns lie on surfaces to tell."""
         config = self.config
+        points = se2.transform_points(map_T_laser, points_laser)
+        k = self._normal_beams
+        if len(points) <= 2 * k:
+            return None
+        tangent = points[2 * k:] - points[:-2 * k]
+        length = np.hypot(tangent[:, 0], tangent[:, 1])
+        same = (length > config.normal_baseline_m[0]) & (length < config.normal_baseline_m[1])
+        if same.sum() < config.min_points:
+            return None
+        normal = np.column_stack([-tangent[same, 1], tangent[same, 0]]) / length[same, None]
+        lever = points[k:-k][same] - map_T_laser[:2]  # rotation about the laser (yaw in metres at 1 m)
+        jacobian = np.column_stack([normal, normal[:, 1] * lever[:, 0] - normal[:, 0] * lever[:, 1]])
+        values, vectors = np.linalg.eigh(jacobian.T @ jacobian)
+        return vectors, values >= config.min_relative_information * values[-1]
+
+    @staticmethod
+    def information_along(vectors: np.ndarray, strong: np.ndarray, map_yaw: float, fixed_sigmas, free_sigmas) -> np.ndarray:
+        """Information over (x, y, yaw) in the laser frame: ``fixed_sigmas`` (m, deg) along the
+        directions the scan fixes, ``free_sigmas`` along those it leaves free (a corridor's axis)."""
         rotation = np.eye(3)
         c, s = np.cos(map_yaw), np.sin(map_yaw)
         rotation[:2, :2] = [[c, s], [-s, c]]  # map -> laser for the x, y part
         basis = rotation @ vectors
         share_xy = basis[0] ** 2 + basis[1] ** 2  # of each unit direction: in x, y (m) and in yaw (rad)
-        strong_precision = share_xy * config.edge_sigma_m ** -2 + basis[2] ** 2 * np.radians(config.edge_sigma_deg) ** -2
-        weak_precision = (share_xy * config.odometry_sigma_m ** -2
-                          + basis[2] ** 2 * np.radians(config.odometry_sigma_deg) ** -2)
-        precision = np.where(strong, strong_precision, weak_precision)
-        return (basis * precision) @ basis.T
+        def precision(sigmas):
+            return share_xy * sigmas[0] ** -2 + basis[2] ** 2 * np.radians(sigmas[1]) ** -2
+        return (basis * np.where(strong, precision(fixed_sigmas), precision(free_sigmas))) @ basis.T
 
     def _is_keyframe(self) -> bool:
         if self._last_keyframe is None:
