@@ -204,17 +204,25 @@ FALSE_CLOSURE_DEG = 10.0
 
 def _closures_against_truth(slam, stamps, truth: np.ndarray) -> dict:
     """Each accepted closure's measurement against the true relative pose of its two nodes: how
-    far off the worst one is, and how many joined different places (the simulator knows)."""
+    far off the worst one is (in all directions, and along those its scan fixes: a closure carries
+    next to no information along a corridor's axis), and how many joined different places (the
+    simulator knows)."""
     index = {stamp: k for k, stamp in enumerate(stamps)}
+    fixed_variance = 2.0 * slam.config.closure_sigma_m ** 2
     errors = []
     for closure in slam.closures:
         if closure.status != "accepted":
             continue
         true = se2.between(truth[index[slam.node_stamps[closure.anchor]]], truth[index[slam.node_stamps[closure.node]]])
         error = se2.between(true, np.array(closure.anchor_T_base))
-        errors.append((float(np.hypot(error[0], error[1])), float(np.degrees(abs(error[2])))))
-    errors = np.array(errors).reshape(-1, 2)
+        # the translation's marginal covariance: the directions it is precise along
+        values, vectors = np.linalg.eigh(np.linalg.inv(slam.graph.information(closure.edge))[:2, :2])
+        along_fixed = vectors[:, values <= fixed_variance].T @ error[:2]
+        errors.append((float(np.hypot(error[0], error[1])), float(np.degrees(abs(error[2]))),
+                       float(np.linalg.norm(along_fixed))))
+    errors = np.array(errors).reshape(-1, 3)
     return {"closures_true_error_max_m": float(errors[:, 0].max()) if len(errors) else None,
+            "closures_true_error_max_fixed_m": float(errors[:, 2].max()) if len(errors) else None,
             "closures_true_error_max_deg": float(errors[:, 1].max()) if len(errors) else None,
             "closures_false_accepted": int(np.sum((errors[:, 0] > FALSE_CLOSURE_M)
                                                   | (errors[:, 1] > FALSE_CLOSURE_DEG)))}

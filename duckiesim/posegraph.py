@@ -101,6 +101,11 @@ class PoseGraph:
                 for i, j, z, kind, robust, enabled in zip(self._edges_i, self._edges_j, self._edges_z,
                                                           self._edges_kind, self._edges_robust, self._edges_enabled)]
 
+    def information(self, edge: int) -> np.ndarray:
+        """(3, 3) the information an edge was added with."""
+        root = self._edges_sqrt_info[edge]
+        return root.T @ root
+
     def edge_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(E,) i, j, kind and enabled of every edge, as arrays."""
         return (np.array(self._edges_i, dtype=np.int64), np.array(self._edges_j, dtype=np.int64),
