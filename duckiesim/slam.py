@@ -1,6 +1,8 @@
 """A scan-matching front end for mapping: each scan is registered with kiss-icp against a local map
 (the last ``local_map_keyframes`` keyframes; 0: every keyframe so far), starting from the previous
-estimate moved by the wheel odometry. It never sees the simulator's true pose (only the start pose
+estimate moved by the wheel odometry and turned, within a few degrees, to where the scan best
+overlays the local map (a correlative yaw search: wheel odometry can turn degrees wrong between two
+scans, beyond what a robust registration recovers from). It never sees the simulator's true pose (only the start pose
 it is told, which fixes where the map frame is). The back end (``graphslam.py``) moves its
 keyframes when loops close and re-anchors it (``reanchor``).
 """
