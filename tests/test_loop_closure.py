@@ -63,11 +63,11 @@ def identical_rooms(tmp_path_factory):
         "simulation": {"encoders": to_dict(REAL_ROBOT_ENCODERS)},
         "mapping": {"front_end": {"local_map_keyframes": 40}}}, "test")
     figures = build_map(config, folder / "map", progress=False)
-    return figures, json.loads((folder / "map.graph.json").read_text())
+    return figures, json.loads((folder / "map.graph.json").read_text()), np.loadtxt(folder / "map.tum")
 
 
 def test_identical_rooms_close_loops_but_never_between_rooms(identical_rooms):
-    figures, graph = identical_rooms
+    figures, graph, _ = identical_rooms
     back_end = figures["back_end"]
     assert back_end["closures_accepted"] >= 5
     # every accepted closure's measurement is within a few cm of the true relative pose along the
@@ -84,7 +84,7 @@ def test_identical_rooms_close_loops_but_never_between_rooms(identical_rooms):
 
 
 def test_graph_file_holds_the_nodes_edges_and_closures(identical_rooms):
-    figures, graph = identical_rooms
+    figures, graph, _ = identical_rooms
     assert len(graph["nodes"]) == figures["back_end"]["nodes"]
     stamps = [node["stamp"] for node in graph["nodes"]]
     assert stamps == sorted(stamps)
@@ -96,6 +96,19 @@ def test_graph_file_holds_the_nodes_edges_and_closures(identical_rooms):
         if closure["edge"] is not None:
             edge = graph["edges"][closure["edge"]]
             assert (edge["i"], edge["j"]) == (closure["anchor"], closure["node"])
+
+
+def test_a_scan_that_is_a_node_sits_at_the_node(identical_rooms):
+    """Every scan that became a node is where the optimized graph puts the node, the scans whose
+    closures re-anchored the front end too (they were once shifted by the correction)."""
+    _, graph, trajectory = identical_rooms
+    at_stamp = {round(row[0], 6): row for row in trajectory}
+    for node in graph["nodes"]:
+        x, y, yaw = node["pose"]
+        row = at_stamp[round(node["stamp"], 6)]
+        qz, qw = row[6], row[7]
+        assert np.hypot(row[1] - x, row[2] - y) < 1e-6
+        assert abs(se2.wrap_angle(2 * np.arctan2(qz, qw) - yaw)) < 1e-6
 
 
 def _ring(count=200, step=0.1):
