@@ -62,7 +62,9 @@ class Submap:
 
 @dataclass(frozen=True)
 class Closure:
-    """One loop-closure try that found a match: node, the submap's first node, and what happened."""
+    """One loop-closure try that found a match: node, the submap member it is tied to (the one the
+    match lies nearest; "outside the gate" records keep the submap's first node), the node's pose
+    seen from it, and what happened."""
 
     node: int
     anchor: int
