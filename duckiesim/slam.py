@@ -118,18 +118,22 @@ class ScanMatchingFrontEnd:
         # coarse to fine: every third yaw, then the ones beside the best of those
         step = np.radians(self.config.yaw_search_step_deg)
         coarse = self._yaw_offsets[np.round(self._yaw_offsets / step).astype(int) % 3 == 0]
-        scores = self._overlay_scores(guess, sample, coarse)
+        # the odometry's word as a prior: a turn it did not see must overlay clearly better
+        prior_rad = max(np.radians(self.config.yaw_search_prior_deg), 2.0 * np.sqrt(self._odometry_yaw_error_ms))
+        scores = self._overlay_scores(guess, sample, coarse, prior_rad)
         best = coarse[int(np.argmax(scores))]  # the first of equals: the smallest turn
         fine = self._yaw_offsets[(np.abs(self._yaw_offsets - best) < 2.5 * step) & (self._yaw_offsets != best)]
         if len(fine):
-            fine_scores = self._overlay_scores(guess, sample, fine)
+            fine_scores = self._overlay_scores(guess, sample, fine, prior_rad)
             if fine_scores.max() > scores.max():
                 best = fine[int(np.argmax(fine_scores))]
         return np.array([guess[0], guess[1], se2.wrap_angle(guess[2] + best)])
 
-    def _overlay_scores(self, guess: np.ndarray, sample: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    def _overlay_scores(self, guess: np.ndarray, sample: np.ndarray, offsets: np.ndarray,
+                        prior_rad: float) -> np.ndarray:
         """How well the scan's points overlay the local map at each yaw offset from the guess (a sum
-        of Gaussians of their distances to the map's nearest points), times the odometry's prior."""
+        of Gaussians of their distances to the map's nearest points), times a Gaussian prior on the
+        offset ``prior_rad`` wide."""
         sigma = self.config.yaw_search_sigma_m
         yaws = guess[2] + offsets
         c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
@@ -139,8 +143,6 @@ class ScanMatchingFrontEnd:
         overlap = np.zeros(distances.shape)
         near = np.isfinite(distances)  # inf: none within 3 sigma, nothing
         overlap[near] = np.exp(-0.5 * (distances[near] / sigma) ** 2)
-        # the odometry's word as a prior: a turn it did not see must overlay clearly better
-        prior_rad = max(np.radians(self.config.yaw_search_prior_deg), 2.0 * np.sqrt(self._odometry_yaw_error_ms))
         return overlap.reshape(len(yaws), -1).sum(axis=1) * np.exp(-0.5 * (offsets / prior_rad) ** 2)
 
     def _add_keyframe(self, map_T_laser: np.ndarray, points_laser: np.ndarray) -> None:

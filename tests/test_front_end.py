@@ -8,6 +8,7 @@ from duckiesim import se2
 from duckiesim.errors import ConfigError
 from duckiesim.mapping import FrontEndConfig
 from duckiesim.slam import ScanMatchingFrontEnd
+from test_loop_closure import _room_scan
 
 ROOM_HALF = (3.0, 2.0)
 ANGLES = np.radians(np.arange(-90.0, 90.0, 0.25))
@@ -15,12 +16,7 @@ ANGLES = np.radians(np.arange(-90.0, 90.0, 0.25))
 
 def _scan(pose):
     """The room's walls seen from ``pose`` (laser = base), in the laser frame: exact ranges."""
-    world_angles = ANGLES + pose[2]
-    direction = np.column_stack([np.cos(world_angles), np.sin(world_angles)])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        reach = np.min(np.stack([np.where(direction[:, k] == 0, np.inf,
-                                          (np.sign(direction[:, k]) * ROOM_HALF[k] - pose[k]) / direction[:, k])
-                                 for k in range(2)]), axis=0)
+    reach = np.hypot(*_room_scan(pose[:2], ANGLES + pose[2], ROOM_HALF).T)
     return np.column_stack([np.cos(ANGLES), np.sin(ANGLES)]) * reach[:, None]
 
 
