@@ -97,6 +97,14 @@ def _robot_options(parser: argparse.ArgumentParser) -> None:
                         help="of a robot with several ray sensors: this one (sensor or link name)")
 
 
+def _sensor_profile_option(parser: argparse.ArgumentParser) -> None:
+    from duckiesim.laser_effects import PROFILES
+
+    parser.add_argument("--sensor-profile", default=None, choices=list(PROFILES), metavar="NAME",
+                        help=f"a named laser: {' | '.join(PROFILES)} (default ideal: the robot's own description, "
+                             "no effects); laser_effects in --config tunes its effects")
+
+
 def _log_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("ROS bags")
     group.add_argument("--scan-topic", default=None, help="the LaserScan topic (default: the bag's only one)")
@@ -180,6 +188,7 @@ def _build_parser() -> argparse.ArgumentParser:
                           "Ctrl-C; with --rrd, writes the file too")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     _robot_options(run)
+    _sensor_profile_option(run)
 
     mapping = commands.add_parser("map", help="drive a world and build its ROS map (pgm + yaml)")
     mapping.add_argument("--config", default=None,
@@ -197,6 +206,7 @@ def _build_parser() -> argparse.ArgumentParser:
                               "the front end driven by the log)")
     mapping.add_argument("--robot", default=None, help="robot xacro (default: shipped mybot)")
     _robot_options(mapping)
+    _sensor_profile_option(mapping)
     mapping.add_argument("--seed", type=int, default=None)
     mapping.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.pgm/.yaml/.tum/.json")
     mapping.add_argument("--bag", default=None, metavar="DIR",
@@ -327,7 +337,7 @@ def _cmd_robots(args) -> int:
 
 
 RUN_OPTIONS = ("world", "robot", "map", "trajectory", "teleop", "duration", "seed", "start", "localizer",
-               "initial_pose", "save_scans", "laser", "goal")
+               "initial_pose", "save_scans", "laser", "goal", "sensor_profile")
 MAP_DEFAULTS = {"trajectory": "explore", "duration": 120.0}  # a map drives its world's exploration
 
 

@@ -168,6 +168,10 @@ class RunConfig:
     robot_args: dict[str, str] = field(default_factory=dict)
     packages: dict[str, str] = field(default_factory=dict)
     laser: str | None = None  # of a robot with several ray sensors: this one (sensor or link name)
+    # a named sensor (duckiesim/laser_effects.py PROFILES): its beams, rate, range and effects
+    sensor_profile: str = "ideal"
+    # the profile's effects, key by key (laser_effects.LaserEffects; every default: the ideal laser)
+    laser_effects: dict[str, typing.Any] = field(default_factory=dict)
     map: str | None = None  # ROS map yaml; None: the world's shipped map
     trajectory: str = "figure8"
     goal: tuple[float, float] | None = None  # drive there on a path planned for the robot (instead of trajectory)
@@ -214,6 +218,9 @@ class RunConfig:
                 check_number(f"goal {label}", value, -limits.MAX_COORDINATE_M, limits.MAX_COORDINATE_M)
         if self.on_collision not in ("stop", "continue"):
             raise ConfigError(f"on_collision must be stop or continue, not {show(self.on_collision)}")
+        from duckiesim import laser_effects
+
+        laser_effects.resolve_effects(self.sensor_profile, self.laser_effects)  # every key checked here
         if self.laser is not None and (not isinstance(self.laser, str) or not self.laser.strip()):
             raise ConfigError(f"laser must name one of the robot's ray sensors, not {show(self.laser)}")
         from duckiesim.localization import registry

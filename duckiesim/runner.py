@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from duckiesim import config as configuration
-from duckiesim import interrupts, outputs, preflight, se2, tum
+from duckiesim import interrupts, laser_effects, outputs, preflight, se2, tum
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError, DuckiesimError, caused_by_interrupt
 from duckiesim.events import KidnapEvent, events_from_config
@@ -292,6 +292,8 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     duration against the laser, a kidnap's target): every fault is found here, before any file."""
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()},
                        config.laser)
+    robot = dataclasses.replace(robot, laser=laser_effects.profile(config.sensor_profile).apply(robot.laser))
+    effects = laser_effects.resolve_effects(config.sensor_profile, config.laser_effects)
     preflight.check_duration(config, robot.laser)
     start = None if config.start is None else np.array(config.start, dtype=float)
     changes = (config.world_changes.remove, config.world_changes.add)
@@ -324,12 +326,13 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     if config.world_changes.drawn:  # random clutter and removals, kept off the route
         world = build_world(robot, config.world, start, *draw_world_changes(
             world, config.world_changes, config.seed, _route_xy(driver), _keep_clear_xy(config, world)))
-    simulation = Simulation(world, robot, rng, config.simulation)
+    simulation = Simulation(world, robot, rng, config.simulation, effects)
     events = events_from_config(config)
     if any(isinstance(event, KidnapEvent) and event.to is None for event in events) \
             and not isinstance(driver, RouteDriver):
         raise ConfigError("a random kidnap needs a scripted trajectory")
-    sensor = SensorDescription.from_laser(robot.laser, robot.base_T_laser, robot.laser_mirrored)
+    sensor = SensorDescription.from_laser(robot.laser, robot.base_T_laser, robot.laser_mirrored,
+                                          simulation.lidar.beam_times())
     built, name, localization_map = build_localizer(config, robot, world, sensor, rng, localizer)
     return Setup(config, robot, world, simulation, driver, sensor, built, name, localization_map, events)
 

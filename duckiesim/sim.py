@@ -16,6 +16,7 @@ import numpy as np
 from duckiesim import se2
 from duckiesim.config import SimulationConfig
 from duckiesim.drive import DiffDriveGeometry, WheelOdometry
+from duckiesim.laser_effects import IDEAL, LaserEffects
 from duckiesim.lidar import Lidar
 from duckiesim.robot import RobotDescription
 from duckiesim.world import World
@@ -37,7 +38,7 @@ class SensorFrame:
 
 class Simulation:
     def __init__(self, world: World, robot: RobotDescription, rng: np.random.Generator,
-                 config: SimulationConfig | None = None):
+                 config: SimulationConfig | None = None, laser_effects: LaserEffects = IDEAL):
         self.world = world
         self.robot = robot
         config = config if config is not None else SimulationConfig()
@@ -51,9 +52,10 @@ class Simulation:
         mujoco.mj_forward(self.model, self.data)
         self.geometry = DiffDriveGeometry(robot.wheel_radius, robot.wheel_separation, robot.axle_x)
         self.rng = rng  # the run's one generator: sensors, encoders and scripted events draw from it
-        self.lidar = Lidar(self.model, robot.laser, rng)
-        self.odometry = WheelOdometry(self.geometry, config.encoders, rng)
         self._root_body = world.body_id(robot.root_link)
+        self.lidar = Lidar(self.model, robot.laser, rng, laser_effects, self.steps_per_scan, self._root_body,
+                           robot.base_T_laser_3d)
+        self.odometry = WheelOdometry(self.geometry, config.encoders, rng)
         root_joint = world.joint_id("root")
         self._root_qpos = self.model.jnt_qposadr[root_joint]
         self._root_dof = self.model.jnt_dofadr[root_joint]
@@ -75,6 +77,8 @@ class Simulation:
                            for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
         self._scan_index = 0
         self.odometry.update(*self.wheel_angles())
+        if self.lidar.scheduled:
+            self.lidar.observe(self.data, 0)
 
     @property
     def time(self) -> float:
@@ -123,6 +127,17 @@ class Simulation:
         """Step the physics one laser period and return the scan and odometry at its end."""
         ctrl, ramped = self.data.ctrl, self._ramped
         remaining = self.steps_per_scan
+        if self.lidar.timed:  # one step at a time: the laser casts the beams due at each
+            max_change = self.wheel_acceleration * self.timestep
+            first = self._scan_index * self.steps_per_scan
+            for step in range(remaining):
+                if np.any(ramped != self._target):
+                    ramped += np.clip(self._target - ramped, -max_change, max_change)
+                    ctrl[:] = ramped + self._servo_integral
+                mujoco.mj_step(self.model, self.data)
+                if step:  # (the first step's state is the last scan's end, already cast)
+                    self.lidar.observe(self.data, first + step)
+            remaining = 0
         if np.any(ramped != self._target):
             max_change = self.wheel_acceleration * self.timestep
             while remaining and np.any(ramped != self._target):
@@ -142,7 +157,11 @@ class Simulation:
         self._scan_index += 1
         mujoco.mj_kinematics(self.model, self.data)  # xpos/xmat lag qpos by one step otherwise
         world_T_laser = self.world_T_laser()
-        ranges = self.lidar.scan(self.data, world_T_laser)
+        if self.lidar.scheduled:
+            self.lidar.observe(self.data, self._scan_index * self.steps_per_scan)
+            ranges = self.lidar.deliver(self._scan_index)
+        else:
+            ranges = self.lidar.scan(self.data, world_T_laser)
         odom_T_base = self.odometry.update(*self.wheel_angles(), dt=self.robot.laser.period)
         map_T_laser = se2.from_matrix(world_T_laser)
         return SensorFrame(self.time, ranges, odom_T_base, self.map_T_base(), map_T_laser, self.touching())

@@ -28,19 +28,25 @@ class SensorDescription:
     noise_stddev: float  # range noise the description declares, m (1 sigma)
     period: float  # nominal time between scans, s
     base_T_laser: np.ndarray  # (3,) planar extrinsic: the laser's pose in the base frame
+    # (B,) each beam's instant relative to the scan's stamp, s (LaserScan's time_increment spread
+    # over the beams); None: all at the stamp (an instant scan). Deskewing a scan needs it.
+    beam_times: np.ndarray | None = None
 
     @property
     def beams(self) -> int:
         return len(self.angles)
 
     @staticmethod
-    def from_laser(laser, base_T_laser, mirrored: bool = False) -> "SensorDescription":
+    def from_laser(laser, base_T_laser, mirrored: bool = False, beam_times=None) -> "SensorDescription":
         """From a ``scan.LaserSpec`` and the planar extrinsic; ``mirrored``: mounted upside down
-        (its beams sweep clockwise in the planar frame)."""
+        (its beams sweep clockwise in the planar frame); ``beam_times`` as the field (all zero: None)."""
         angles = np.asarray(laser.angles, dtype=float)
+        if beam_times is not None and not np.any(beam_times):
+            beam_times = None
         return SensorDescription(-angles if mirrored else angles, float(laser.range_min),
                                  float(laser.range_max), float(laser.noise_stddev), float(laser.period),
-                                 np.asarray(base_T_laser, dtype=float))
+                                 np.asarray(base_T_laser, dtype=float),
+                                 None if beam_times is None else np.asarray(beam_times, dtype=float))
 
 
 @dataclass(frozen=True, eq=False)

@@ -37,6 +37,7 @@ from duckiesim import se2
 from duckiesim.errors import ConfigError
 from duckiesim.localization import ekf
 from duckiesim.localization.base import Drawables, Estimate, Localizer, LocalizerContext, Measurement
+from duckiesim.localization.deskew import deskew
 from duckiesim.localization.registration import get_registration
 from duckiesim.localization.settings import LocalizerConfig
 from duckiesim.maps import beams_through_walls, grid_to_points
@@ -61,6 +62,10 @@ class _ScanToMapEkf(Localizer):
         self.angles = context.sensor.angles
         self._beam_directions = np.vstack([np.cos(self.angles), np.sin(self.angles)])  # (2, beams)
         self._laser_T_base = se2.inverse(self.base_T_laser)
+        times = context.sensor.beam_times
+        self._beam_times = times if config.deskew and times is not None and np.any(times) else None
+        self._twist = np.zeros(3)  # the base's (vx, vy, w) by the odometry over the last step
+        self._range_max = float(context.sensor.range_max)
         localization_map = context.map
         self.grid = localization_map.grid
         # a grid built from laser scans has its surfaces about one range stddev (of the laser that
@@ -100,6 +105,7 @@ class _ScanToMapEkf(Localizer):
         dt = self._checked_dt(measurement.dt)
         self._step_dt = dt
         motion = self._predict(measurement, dt)
+        self._twist = np.asarray(motion, dtype=float) / dt if dt > 0.0 else np.zeros(3)
         rejected_before = self.rejected
         self._travel_m += math.hypot(motion[0], motion[1])
         self._turn_rad += abs(float(motion[2]))
@@ -180,14 +186,21 @@ class _ScanToMapEkf(Localizer):
 
     def _scan_points(self, ranges: np.ndarray) -> np.ndarray:
         """scan.scan_to_points with the beams' directions computed once; (M, 2), stored as (2, M)
-        (a transposed view), the layout registration works in."""
+        (a transposed view), the layout registration works in. A reading at range_max is a driver's
+        "no return" (LaserScan: values beyond [range_min, range_max] are not measurements). A swept
+        scan is deskewed: each beam moved to the stamp's laser frame by the odometry's motion."""
         ranges = np.asarray(ranges, dtype=float)
         if ranges.shape != self.angles.shape:
             return scan_to_points(ranges, self.angles)
         valid = np.isfinite(ranges)
-        if np.count_nonzero(valid) == len(valid):
-            return (self._beam_directions * ranges).T
-        return (self._beam_directions[:, valid] * ranges[valid]).T
+        if np.count_nonzero(valid) == len(valid) and self._beam_times is None:
+            if not np.any(ranges >= self._range_max):
+                return (self._beam_directions * ranges).T
+        valid &= ranges < self._range_max
+        points = (self._beam_directions[:, valid] * ranges[valid]).T
+        if self._beam_times is not None:
+            points = deskew(points, self._beam_times[valid], self._twist, self.base_T_laser)
+        return points
 
     def correct(self, ranges: np.ndarray):
         """Register the scan and update; returns (accepted, registration result)."""

@@ -145,6 +145,8 @@ class LocalizerConfig:
     motion_noise: MotionNoise = field(default_factory=MotionNoise)
     icp_score_scale: float = 1.0  # ekf-icp-original: R = scale x fitness (the report gives no value)
     original_process_variance: float = 1.0  # ekf-icp-original: Q = I per prediction, as the original
+    # a swept scan (the sensor declares beam times) is deskewed by the odometry's motion before registration
+    deskew: bool = True
     uncertain_after_s: float = 0.5  # no accepted correction for this long: "uncertain"
     # ... for this long, or corrections rejected without a break for lost_after_rejections_s: "lost";
     # either needs at least lost_min_failed_scans failed scans in a row (a real log's gap of a
