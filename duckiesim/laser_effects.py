@@ -232,27 +232,36 @@ def time_increment(samples: int, angle_increment: float, period: float, effects:
 
 # -- what a return becomes -------------------------------------------------------------------------
 
-@dataclass
+DRAW_BLOCK = 64  # scans' random numbers drawn at a time (one call per scan costs more than the numbers)
+
+
 class BeamDraws:
-    """One scan's random numbers, drawn in one call so every scan takes the same count (the same
-    seed gives the same scans whichever effects fire)."""
+    """Each scan's random numbers, the same count every scan (the same seed gives the same scans
+    whichever effects fire): a standard normal per beam for the range noise, a uniform that decides
+    whether the return is lost, and one that decides a short return (below its probability p, where
+    it also places it: u / p is uniform) or a mixed pixel (above 1 - p)."""
 
-    noise: np.ndarray
-    detect: np.ndarray
-    mixed: np.ndarray
-    mixed_at: np.ndarray
-    short: np.ndarray
-    short_at: np.ndarray
+    def __init__(self, rng: np.random.Generator, samples: int):
+        self.rng = rng
+        self._normal = np.empty((DRAW_BLOCK, samples))
+        self._uniform = np.empty((DRAW_BLOCK, 2, samples))
+        self._row = DRAW_BLOCK
 
-
-def draw(rng: np.random.Generator, samples: int) -> BeamDraws:
-    uniform = rng.random((5, samples))
-    return BeamDraws(rng.standard_normal(samples), *uniform)
+    def next(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(noise, lose, odd) for one scan."""
+        if self._row == DRAW_BLOCK:
+            self.rng.standard_normal(out=self._normal)
+            self.rng.random(out=self._uniform)
+            self._row = 0
+        row = self._row
+        self._row += 1
+        return self._normal[row], self._uniform[row, 0], self._uniform[row, 1]
 
 
 @dataclass
 class SurfaceTable:
-    """Per world geom: reflectivity, dropout probability and transparency (index = geom id)."""
+    """Per world geom: reflectivity, dropout probability and transparency (index = geom id; one
+    more entry at the end, the default surface, is what geom id -1, no hit, reads)."""
 
     reflectivity: np.ndarray
     dropout: np.ndarray
@@ -260,7 +269,7 @@ class SurfaceTable:
 
     @staticmethod
     def of(geom_names: list[str], effects: LaserEffects) -> "SurfaceTable":
-        count = len(geom_names)
+        count = len(geom_names) + 1
         table = SurfaceTable(np.full(count, effects.default_reflectivity), np.zeros(count), np.zeros(count, bool))
         for index, name in enumerate(geom_names):
             material = effects.material_of(name or "")
@@ -272,48 +281,60 @@ class SurfaceTable:
 
 
 def returns(true: np.ndarray, cos_incidence: np.ndarray, geomid: np.ndarray, surfaces: SurfaceTable,
-            effects: LaserEffects, noise_stddev: float, noise_mean: float, draws: BeamDraws) -> np.ndarray:
+            effects: LaserEffects, noise_stddev: float, noise_mean: float, draws) -> np.ndarray:
     """Ranges (float64, NaN where the return is lost, -1 where nothing was hit) from true hit
-    distances (-1: no hit), the cosine of each hit's incidence and the geom hit."""
+    distances (-1: no hit), the cosine of each hit's incidence and the geom hit (-1: none);
+    ``draws`` = (noise, lose, odd) as ``BeamDraws.next`` gives them.
+
+    The incidence fade is linear in the cosine, from cos(dropout_incidence_deg) down to 0 at grazing."""
+    noise, lose, odd = draws
     hit = true >= 0.0
-    geom = np.where(hit, geomid, 0)
-    cos_incidence = np.clip(cos_incidence, 1e-3, 1.0)
-    sigma = noise_stddev + effects.range_noise_per_m * np.where(hit, true, 0.0)
+    cos = np.maximum(cos_incidence, 1e-3)
+    sigma = noise_stddev + effects.range_noise_per_m * true
     if effects.incidence_noise:
-        sigma = sigma * (1.0 + effects.incidence_noise * (1.0 / cos_incidence - 1.0))
-    ranges = true + noise_mean + sigma * draws.noise
-    lost = np.zeros(len(true), dtype=bool)
+        sigma *= 1.0 + effects.incidence_noise * (1.0 / cos - 1.0)
+    ranges = sigma * noise
+    ranges += true + noise_mean
+    keep = None  # the probability the return survives every way of being lost
     if effects.dropout_incidence_deg < 90.0:
-        incidence = np.degrees(np.arccos(cos_incidence))
-        fade = (incidence - effects.dropout_incidence_deg) / (90.0 - effects.dropout_incidence_deg)
-        lost |= draws.detect < fade
+        keep = np.minimum(cos * (1.0 / math.cos(math.radians(effects.dropout_incidence_deg))), 1.0)
     if effects.detection_range_10pct_m is not None:
-        reach = effects.detection_range_10pct_m * np.sqrt(surfaces.reflectivity[geom] * cos_incidence
-                                                          / REFERENCE_REFLECTIVITY)
-        # the same draw as the incidence fade: a return weak on both counts is lost once
-        lost |= (true - reach) / (2 * DETECTION_SOFTNESS * reach) + 0.5 > 1.0 - draws.detect
-    if surfaces.dropout.any():
-        lost |= draws.mixed_at < surfaces.dropout[geom]  # (mixed_at is used only at depth edges)
-    ranges[lost & hit] = np.nan
-    if effects.mixed_pixel_probability:
-        _mix_edges(ranges, true, hit, effects, draws)
-    if effects.short_return_probability:
-        short = draws.short < effects.short_return_probability
-        upto = np.where(hit, true, np.inf)
-        ranges[short] = np.minimum(upto[short], 30.0) * draws.short_at[short]
-        hit = hit | short
+        reach = np.sqrt(surfaces.reflectivity[geomid] * cos * (1.0 / REFERENCE_REFLECTIVITY))
+        reach *= effects.detection_range_10pct_m
+        seen = np.clip(0.5 - (true / reach - 1.0) * (0.5 / DETECTION_SOFTNESS), 0.0, 1.0)
+        keep = seen if keep is None else keep * seen
+    if effects.materials and surfaces.dropout.any():
+        stays = 1.0 - surfaces.dropout[geomid]
+        keep = stays if keep is None else keep * stays
+    if keep is not None:
+        ranges[lose >= keep] = np.nan
+    short_share = effects.short_return_probability
+    if short_share:
+        short = np.flatnonzero(odd < short_share)
+        if len(short):
+            reach = np.where(hit[short], true[short], 30.0)
+            ranges[short] = np.minimum(reach, 30.0) * (odd[short] / short_share)
+            hit[short] = True
+    if effects.mixed_pixel_probability and len(true) > 2:
+        _mix_edges(ranges, true, hit, effects, odd)
     ranges[~hit] = -1.0
     return ranges
 
 
-def _mix_edges(ranges, true, hit, effects, draws) -> None:
-    """A beam at a depth edge (its neighbour farther by ``mixed_pixel_edge_m``) returns, with the
-    effect's probability, a range between the two surfaces: its footprint straddles both."""
-    if len(true) < 2:
-        return
+def _mix_edges(ranges, true, hit, effects, odd) -> None:
+    """A beam at a depth edge (its neighbour farther by ``mixed_pixel_edge_m``, or no return) returns,
+    with the effect's probability, a range between the two surfaces: its footprint straddles both."""
     far = np.where(hit, true, np.inf)
-    for neighbour in (np.roll(far, 1), np.roll(far, -1)):
-        edge = hit & (neighbour - far > effects.mixed_pixel_edge_m) & np.isfinite(neighbour)
-        edge[[0, -1]] = False  # the fan's two ends have one neighbour each (no wrap)
-        mixed = edge & (draws.mixed < effects.mixed_pixel_probability)
-        ranges[mixed] = far[mixed] + draws.mixed_at[mixed] * (neighbour[mixed] - far[mixed])
+    with np.errstate(invalid="ignore"):  # inf - inf between two beams without a return: no edge
+        step = np.diff(far)  # far[i + 1] - far[i]
+    share = effects.mixed_pixel_probability
+    for beams, neighbours in ((np.flatnonzero(step > effects.mixed_pixel_edge_m), 1),  # the next beam is behind
+                              (np.flatnonzero(-step > effects.mixed_pixel_edge_m) + 1, -1)):  # the previous one
+        if not len(beams):
+            continue
+        beams = beams[(odd[beams] > 1.0 - share) & hit[beams]]
+        behind = far[beams + neighbours]
+        fraction = (1.0 - odd[beams]) / share
+        finite = np.isfinite(behind)
+        beams, behind, fraction = beams[finite], behind[finite], fraction[finite]
+        ranges[beams] = far[beams] + fraction * (behind - far[beams])

@@ -116,7 +116,14 @@ class Lidar:
 
 
 class _Schedule:
-    """Which beams are cast at which physics step, the scans being cast, and what becomes of them."""
+    """When each scan is cast, the scans cast and not yet stamped, and what becomes of them.
+
+    A scan is cast once, at the physics state nearest the middle of its sweep: each beam's direction
+    is turned by the yaw rate to its own instant, and its range moved by the laser's travel to that
+    instant along the surface's normal (exact on a flat surface; a beam within the travel, about
+    6 mm at 1 m/s, of an edge is the one it misplaces). One cast a scan costs what an ideal scan
+    costs, where a cast per physics step cost 7x that.
+    """
 
     def __init__(self, model, spec: LaserSpec, effects: LaserEffects, steps_per_scan: int, root_body: int,
                  base_T_laser_3d, rng: np.random.Generator):
@@ -126,116 +133,101 @@ class _Schedule:
         self.base_T_laser = np.eye(4) if base_T_laser_3d is None else np.asarray(base_T_laser_3d, dtype=float)
         dt = spec.period / steps_per_scan
         times = laser_effects.beam_times(spec.samples, spec.angle_increment, spec.period, effects)
-        lag = np.maximum(0, np.rint(-times / dt)).astype(int)  # snapshots before the stamp
-        self.max_lag = int(lag.max()) if len(lag) else 0
-        self.groups = []  # (lag, beam indices, seconds from the snapshot to each beam's instant)
-        for value in np.unique(lag):
-            beams = np.flatnonzero(lag == value)
-            self.groups.append((int(value), beams, times[beams] + value * dt))
+        middle = 0.5 * (times.min() + times.max()) if len(times) else 0.0
+        self.lag = max(0, int(np.rint(-middle / dt)))  # physics steps from the cast to the stamp
+        self.offsets = times + self.lag * dt  # s from the cast to each beam's instant
+        self.swept = bool(np.any(self.offsets))
         self.angles = spec.angles
         self.jitter = np.radians(effects.angular_jitter_deg)
         names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(model.ngeom)]
         self.surfaces = laser_effects.SurfaceTable.of(names, effects)
-        robot = model.geom_group == ROBOT_GEOM_GROUP
-        self.surfaces.transparent &= ~robot
+        self.surfaces.transparent[:-1] &= model.geom_group != ROBOT_GEOM_GROUP
         self.glass = bool(self.surfaces.transparent.any())
         if self.glass:
-            model.geom_group[self.surfaces.transparent] = TRANSPARENT_GEOM_GROUP
+            model.geom_group[self.surfaces.transparent[:-1]] = TRANSPARENT_GEOM_GROUP
         self.geomgroup = np.ones(6, dtype=np.uint8)
         self.geomgroup[ROBOT_GEOM_GROUP] = 0
         self.through_glass = self.geomgroup.copy()
         self.through_glass[TRANSPARENT_GEOM_GROUP] = 0
-        self.pending: dict[int, _ScanCast] = {}
+        self.pending: dict[int, tuple] = {}
         self.started = False
+        self._local = np.zeros((spec.samples, 3))
+        if not self.jitter:
+            self._local[:, 0], self._local[:, 1] = np.cos(self.angles), np.sin(self.angles)
+        self._world_T_base = np.eye(4)
+        self._origin = np.zeros(3)
+        self._draws = laser_effects.BeamDraws(rng, spec.samples)
 
     def observe(self, data, snapshot: int) -> None:
-        first = not self.started  # the run's first state: also every beam due before it (none earlier)
+        first = not self.started  # the run's first state: also the scans due before it (none earlier)
         self.started = True
-        for lag, beams, delta in self.groups:
-            last = (snapshot + lag) // self.steps  # the scan whose beams of this lag fall here
-            if first:
-                scans = range(1, last + 1)
-            elif (snapshot + lag) % self.steps == 0 and last >= 1:
-                scans = (last,)
-            else:
-                continue
-            for scan_index in scans:
-                self._cast(data, self._pending(scan_index), beams, delta)
+        due, early = divmod(snapshot + self.lag, self.steps)
+        if first:
+            for scan_index in range(1, due + 1):
+                self.pending[scan_index] = self._cast(data)
+        elif not early and due >= 1:
+            self.pending[due] = self._cast(data)
 
-    def _pending(self, scan_index: int) -> "_ScanCast":
-        cast = self.pending.get(scan_index)
-        if cast is None:
-            samples = self.spec.samples
-            jitter = self.rng.standard_normal(samples) * self.jitter if self.jitter else None
-            cast = self.pending[scan_index] = _ScanCast(samples, jitter, self.glass)
-        return cast
-
-    def _cast(self, data, cast: "_ScanCast", beams: np.ndarray, delta: np.ndarray) -> None:
-        world_T_base = np.eye(4)
+    def _cast(self, data) -> tuple:
+        spec, samples = self.spec, self.spec.samples
+        world_T_base = self._world_T_base
         world_T_base[:3, :3] = data.xmat[self.root_body].reshape(3, 3)
         world_T_base[:3, 3] = data.xpos[self.root_body]
         world_T_laser = world_T_base @ self.base_T_laser
-        angles = self.angles[beams] if cast.jitter is None else self.angles[beams] + cast.jitter[beams]
-        local = np.column_stack([np.cos(angles), np.sin(angles), np.zeros(len(beams))])
-        vec = local @ world_T_laser[:3, :3].T
+        self._origin[:] = world_T_laser[:3, 3]
         yaw_rate = float(data.cvel[self.root_body][2])  # world z, at this state
-        if yaw_rate and np.any(delta):
-            turn = yaw_rate * delta
-            c, s = np.cos(turn), np.sin(turn)
-            vec[:, 0], vec[:, 1] = c * vec[:, 0] - s * vec[:, 1], s * vec[:, 0] + c * vec[:, 1]
-        count = len(beams)
-        origin = np.ascontiguousarray(world_T_laser[:3, 3])
-        flat = np.ascontiguousarray(vec).reshape(-1)
-        geomid = np.empty(count, dtype=np.int32)
-        dist = np.empty(count)
-        normal = np.empty(count * 3)
-        mujoco.mj_multiRay(self.model, data, origin, flat, self.geomgroup, True, -1, geomid, dist, normal,
-                           count, self.spec.range_max)
-        cast.dist[beams], cast.geomid[beams] = dist, geomid
-        cast.cos[beams] = np.abs(np.einsum("ij,ij->i", normal.reshape(-1, 3), vec))
-        if self.glass:
-            mujoco.mj_multiRay(self.model, data, origin, flat, self.through_glass, True, -1, geomid, dist, normal,
-                               count, self.spec.range_max)
-            cast.through[beams], cast.through_geomid[beams] = dist, geomid
-            cast.through_cos[beams] = np.abs(np.einsum("ij,ij->i", normal.reshape(-1, 3), vec))
-        cast.count += count
+        local = self._local
+        if self.jitter or (self.swept and yaw_rate):
+            angles = self.angles + yaw_rate * self.offsets if self.swept else self.angles.copy()
+            if self.jitter:
+                angles += self.rng.standard_normal(samples) * self.jitter
+            np.cos(angles, out=local[:, 0])
+            np.sin(angles, out=local[:, 1])
+        vec = local @ world_T_laser[:3, :3].T  # the laser's yaw rate is the base's: a planar laser
+        geomid = np.empty(samples, dtype=np.int32)
+        dist = np.empty(samples)
+        normal = np.empty((samples, 3))
+        mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.geomgroup, True, -1, geomid, dist,
+                           normal.reshape(-1), samples, spec.range_max)
+        if self.glass and self.surfaces.transparent[geomid].any():
+            through = (np.empty(samples, dtype=np.int32), np.empty(samples), np.empty((samples, 3)))
+            mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.through_glass, True, -1,
+                               through[0], through[1], through[2].reshape(-1), samples, spec.range_max)
+            reflects = self.rng.random(samples)  # drawn only when glass is in sight
+            on_glass = self.surfaces.transparent[geomid]
+            specular = np.abs(np.einsum("ij,ij->i", normal, vec)) > np.cos(np.radians(laser_effects.SPECULAR_DEG))
+            passes = on_glass & ~(specular & (reflects < self.surfaces.reflectivity[geomid]))
+            geomid[passes], dist[passes], normal[passes] = through[0][passes], through[1][passes], through[2][passes]
+        facing = np.einsum("ij,ij->i", normal, vec)  # cos of the incidence, negative (the normal faces the beam)
+        if self.swept:
+            # the laser's travel from the cast to each beam's instant, projected on the hit surface's
+            # normal, shortens or lengthens the beam by that over the incidence's cosine
+            along = normal @ _point_velocity(self.model, data, self.root_body, self._origin)
+            along *= self.offsets
+            np.divide(along, facing, out=along, where=dist >= 0.0)
+            dist -= along * (dist >= 0.0)  # r' = r - (n . travel) / (n . u)
+        return dist, geomid, np.abs(facing)
 
     def deliver(self, scan_index: int) -> np.ndarray:
         cast = self.pending.pop(scan_index, None)
-        if cast is None or cast.count < self.spec.samples:  # cannot happen: every beam's state precedes its stamp
-            raise RuntimeError(f"laser scan {scan_index} was not cast whole")
+        if cast is None:  # cannot happen: every scan's cast state precedes its stamp
+            raise RuntimeError(f"laser scan {scan_index} was not cast")
+        dist, geomid, cos = cast
         spec, effects = self.spec, self.effects
-        draws = laser_effects.draw(self.rng, spec.samples)
-        dist, geomid, cos = cast.dist, cast.geomid, cast.cos
-        if self.glass:
-            on_glass = (geomid >= 0) & self.surfaces.transparent[np.maximum(geomid, 0)]
-            specular = cos > np.cos(np.radians(laser_effects.SPECULAR_DEG))
-            reflects = draws.short_at < self.surfaces.reflectivity[np.maximum(geomid, 0)]
-            passes = on_glass & ~(specular & reflects)
-            dist = np.where(passes, cast.through, dist)
-            geomid = np.where(passes, cast.through_geomid, geomid)
-            cos = np.where(passes, cast.through_cos, cos)
         ranges = laser_effects.returns(dist, cos, geomid, self.surfaces, effects, spec.noise_stddev,
-                                       spec.noise_mean, draws)
+                                       spec.noise_mean, self._draws.next())
         lost = ~(ranges >= 0.0)  # NaN (lost) and -1 (no hit)
         if spec.range_resolution > 0:
             ranges = np.rint(ranges / spec.range_resolution) * spec.range_resolution
-        no_return = spec.range_max if effects.no_return == "max" else np.inf
-        ranges[lost | (ranges > spec.range_max)] = no_return
+        ranges[lost | (ranges > spec.range_max)] = spec.range_max if effects.no_return == "max" else np.inf
         ranges[ranges < spec.range_min] = -np.inf
         return ranges.astype(np.float32)
 
 
-class _ScanCast:
-    """One scan's beams as they are cast, over one or more physics steps."""
-
-    def __init__(self, samples: int, jitter, glass: bool):
-        self.jitter = jitter
-        self.dist = np.full(samples, -1.0)
-        self.geomid = np.full(samples, -1, dtype=np.int32)
-        self.cos = np.ones(samples)
-        if glass:
-            self.through = np.full(samples, -1.0)
-            self.through_geomid = np.full(samples, -1, dtype=np.int32)
-            self.through_cos = np.ones(samples)
-        self.count = 0
+def _point_velocity(model, data, body: int, point: np.ndarray) -> np.ndarray:
+    """World-frame velocity of a point fixed to a body, at the state of the body's kinematics."""
+    velocity = np.zeros(6)  # [angular, linear at the body's frame origin], world axes
+    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, body, velocity, 0)
+    (wx, wy, wz), linear = velocity[:3], velocity[3:]
+    rx, ry, rz = point - data.xpos[body]
+    return linear + np.array([wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx])
