@@ -31,7 +31,8 @@ Steps (``calibrate``):
    rate (more than ``SHORT_M`` beyond it: open doors, glass, gaps in the map);
 5. the distances (``compare``) between the real and the simulated residuals, clipped to
    +-``CLIP_M``: Wasserstein-1 and the Kolmogorov-Smirnov statistic per bin;
-6. the fit (``fit``): a deterministic coordinate search over ``StaticParams`` minimising
+6. the fit (``fit``): a deterministic coordinate search (line searches, and Powell's step along each
+   round's move) over ``StaticParams`` minimising
    ``objective`` (the per-bin W1 summed over range and incidence bins plus the absolute
    differences of the no-return and short-return rates per bin), every candidate simulated with the
    same random draws (common random numbers, from ``np.random.default_rng(seed)``).
@@ -349,39 +350,77 @@ class FitResult:
     history: list = field(default_factory=list)  # (round, knob, value, cost) of each accepted change
 
 
-def fit(real: ScanStatistics, casts: Casts, draws: laser_effects.BeamDraws, start: StaticParams,
-        range_resolution: float = 0.0, use: np.ndarray | None = None, knobs=FIT_ORDER, rounds: int = 4,
-        points: int = 9, shrink: float = 0.4, base: LaserEffects = IDEAL, bounds=None) -> FitResult:
-    """Coordinate search: each round, each knob in turn takes the best of ``points`` values spread
-    over +-span around its current value (the whole search range in the first round, ``shrink``
-    times less each round after), the others held; deterministic (the same draws for every candidate;
-    ties keep the current value)."""
+def fit(real: ScanStatistics, casts: Casts, draws, start: StaticParams, range_resolution: float = 0.0,
+        use: np.ndarray | None = None, knobs=FIT_ORDER, rounds: int = 6, points: int = 9,
+        base: LaserEffects = IDEAL, bounds=None, tolerance: float = 1e-4) -> FitResult:
+    """Coordinate search with line searches, deterministic (the same draws for every candidate).
+
+    Each round, each knob in turn: the best of ``points`` values spread over its whole search range
+    (and its current value), then a bounded Brent search within one grid step of it, the others
+    held. After each round, a line search along the round's whole move (Powell's step: the noise
+    knobs trade off along a valley that knob-by-knob steps only zigzag down). Stops after
+    ``rounds`` or when a round gains less than ``tolerance`` (relative)."""
+    from scipy.optimize import minimize_scalar
+
     bounds = {**SEARCH_BOUNDS, **(bounds or {})}
+    low = np.array([bounds[k][0] for k in knobs], dtype=float)
+    high = np.array([bounds[k][1] for k in knobs], dtype=float)
+    evaluations = 0
+    cache: dict[tuple, float] = {}
 
-    def cost_of(params: StaticParams) -> float:
-        return objective(real, statistics(simulate(casts, params, draws, range_resolution, base), casts, use))
+    def params_of(vector) -> StaticParams:
+        return dataclasses.replace(start, **{k: float(v) for k, v in zip(knobs, vector)})
 
-    current = start
-    if current.detection_range_10pct_m is None and "detection_range_10pct_m" in knobs:
-        current = dataclasses.replace(current, detection_range_10pct_m=bounds["detection_range_10pct_m"][1])
+    def cost_of(vector) -> float:
+        nonlocal evaluations
+        vector = np.clip(vector, low, high)
+        key = tuple(np.round(vector, 12))
+        if key not in cache:
+            evaluations += 1
+            simulated = simulate(casts, params_of(vector), draws, range_resolution, base)
+            cache[key] = objective(real, statistics(simulated, casts, use))
+        return cache[key]
+
+    first = [getattr(start, k) for k in knobs]
+    first = [high[i] if value is None else value for i, value in enumerate(first)]  # detection off: its far end
+    current = np.clip(np.array(first, dtype=float), low, high)
     best = start_cost = cost_of(current)
-    evaluations, history = 1, []
+    history = []
     for round_number in range(rounds):
-        for knob in knobs:
-            low, high = bounds[knob]
-            span = (high - low) / 2 * shrink ** round_number
-            value = float(np.clip(getattr(current, knob), low, high))
-            candidates = np.unique(np.clip(value + span * np.linspace(-1.0, 1.0, points), low, high))
-            for candidate in candidates:
-                if candidate == getattr(current, knob):
-                    continue
-                trial = dataclasses.replace(current, **{knob: float(candidate)})
-                cost = cost_of(trial)
-                evaluations += 1
-                if cost < best - 1e-12:
-                    best, current = cost, trial
-                    history.append((round_number, knob, float(candidate), cost))
-    return FitResult(current, best, start_cost, evaluations, history)
+        round_start, round_cost = current.copy(), best
+        for i, knob in enumerate(knobs):
+            grid = np.linspace(low[i], high[i], points)
+            trials = []
+            for value in grid:
+                trial = current.copy()
+                trial[i] = value
+                trials.append((cost_of(trial), value))
+            cost, value = min(trials + [(best, current[i])])
+            step = grid[1] - grid[0]
+
+            def along(x, i=i):
+                trial = current.copy()
+                trial[i] = x
+                return cost_of(trial)
+
+            found = minimize_scalar(along, bounds=(max(low[i], value - step), min(high[i], value + step)),
+                                    method="bounded", options={"xatol": 1e-4 * (high[i] - low[i])})
+            if found.fun < cost:
+                cost, value = float(found.fun), float(found.x)
+            if cost < best - 1e-12:
+                best, current = cost, current.copy()
+                current[i] = value
+                history.append((round_number, knob, float(value), float(best)))
+        move = current - round_start
+        if np.any(move):
+            found = minimize_scalar(lambda t: cost_of(current + t * move), bounds=(0.0, 3.0), method="bounded",
+                                    options={"xatol": 1e-3})
+            if found.fun < best - 1e-12:
+                best, current = float(found.fun), np.clip(current + found.x * move, low, high)
+                history.append((round_number, "round move", float(found.x), float(best)))
+        if round_cost - best < tolerance * max(round_cost, 1e-12):
+            break
+    return FitResult(params_of(current), best, start_cost, evaluations, history)
 
 
 # -- the Intel calibration -------------------------------------------------------------------------
@@ -424,7 +463,7 @@ def refine_poses(grid, ranges: np.ndarray, map_T_laser: np.ndarray, angles: np.n
     return refined, ok
 
 
-def calibrate(log_path, reference_path, map_yaml, every: int = 1, seed: int = 0, rounds: int = 4,
+def calibrate(log_path, reference_path, map_yaml, every: int = 1, seed: int = 0, rounds: int = 6,
               refine: bool = True, progress=None) -> CalibrationResult:
     """The whole calibration on a real log (module docstring); ``every``: every n-th reference pose."""
     from duckiesim.logs.base import open_log
@@ -645,7 +684,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="writes OUT.png and OUT.md")
     parser.add_argument("--every", type=int, default=1, help="every n-th reference pose (default 1: all)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rounds", type=int, default=4, help="coordinate-search rounds")
+    parser.add_argument("--rounds", type=int, default=6, help="coordinate-search rounds")
     parser.add_argument("--no-refine", action="store_true", help="keep the reference poses as they are")
     options = parser.parse_args(argv)
     if options.every < 1:

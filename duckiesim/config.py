@@ -118,6 +118,26 @@ class Clutter:
         check_number("clutter.route_clearance_m", self.route_clearance_m, 0.0, 10.0, unit="m")
 
 
+MAX_PEOPLE = 200
+
+
+@dataclass(frozen=True)
+class People:
+    """People walking in the free space the robot starts in, in no map (duckiesim/crowd.py)."""
+
+    count: int = 5
+    speed_m_s: float = 1.0  # walking pace
+    radius_m: float = 0.2  # each a cylinder this wide, 1.7 m tall
+    keep_away_m: float = 0.8  # from the robot's base_link: people give way to a robot
+
+    def __post_init__(self):
+        if isinstance(self.count, bool) or not isinstance(self.count, int) or not 0 <= self.count <= MAX_PEOPLE:
+            raise ConfigError(f"people.count must be an integer in [0, {MAX_PEOPLE}], not {show(self.count)}")
+        check_number("people.speed_m_s", self.speed_m_s, 0.0, 5.0, unit="m/s")
+        check_number("people.radius_m", self.radius_m, 0.05, 1.0, unit="m")
+        check_number("people.keep_away_m", self.keep_away_m, 0.0, 10.0, unit="m")
+
+
 @dataclass(frozen=True)
 class WorldChanges:
     """How the simulated world differs from the shipped one (its map stays as it was).
@@ -131,9 +151,19 @@ class WorldChanges:
     add: tuple[ExtraObstacle, ...] = ()
     remove_fraction: float = 0.0
     clutter: Clutter | None = None
+    people: People | None = None
+    # obstacles moved since the map was made: geom name -> [dx, dy, dyaw] (m, m, rad)
+    move: dict[str, typing.Any] = field(default_factory=dict)
 
     def __post_init__(self):
         check_number("remove_fraction", self.remove_fraction, 0.0, 1.0)
+        for name, offset in self.move.items():
+            ok = isinstance(offset, (list, tuple)) and len(offset) == 3 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= 1000
+                for v in offset)
+            if not ok:
+                raise ConfigError(f"move: {name}: expected [dx, dy, dyaw] (three finite numbers, m, m, rad), "
+                                  f"got {show(offset)}")
 
     @property
     def drawn(self) -> bool:

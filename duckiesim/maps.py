@@ -839,14 +839,23 @@ def beams_through_walls(grid: OccupancyGrid, map_T_laser, ranges, angles, margin
     r, a = ranges[valid], np.asarray(angles, dtype=float)[valid] + float(map_T_laser[2])
     if len(r) == 0:
         return np.zeros(0, dtype=bool)
+    # each beam's own samples only (a ragged set: most beams are far shorter than the longest),
+    # in the grid's cell coordinates (one transform of the laser, not one per sample)
     step = grid.resolution / 2.0
     reach = np.clip(r - margin_m, 0.0, None)
-    samples = np.arange(1, int(np.ceil(reach.max() / step)) + 1) * step
-    inside = samples[None, :] < reach[:, None]
-    x = map_T_laser[0] + np.cos(a)[:, None] * samples[None, :]
-    y = map_T_laser[1] + np.sin(a)[:, None] * samples[None, :]
-    row, column = (cells.reshape(x.shape) for cells in grid.world_to_cell(np.column_stack([x.ravel(), y.ravel()])))
-    on_grid = inside & (column >= 0) & (column < grid.width) & (row >= 0) & (row < grid.height)
-    occupied = np.zeros_like(on_grid)
-    occupied[on_grid] = grid.occupied[row[on_grid], column[on_grid]]
-    return occupied.any(axis=1)
+    counts = np.maximum(np.ceil(reach / step).astype(np.int64) - 1, 0)  # samples k x step < reach, k >= 1
+    counts[(counts + 1) * step < reach] += 1  # (ceil's edge: reach an exact multiple of the step)
+    beam = np.repeat(np.arange(len(r)), counts)
+    if not len(beam):
+        return np.zeros(len(r), dtype=bool)
+    k = np.arange(1, len(beam) + 1) - np.repeat(np.cumsum(counts) - counts, counts)
+    grid_T_laser = se2.compose(se2.inverse(grid.origin), map_T_laser)
+    theta = a - float(map_T_laser[2]) + grid_T_laser[2]
+    along = k * (step / grid.resolution)
+    column = np.floor(grid_T_laser[0] / grid.resolution + np.cos(theta)[beam] * along).astype(np.int64)
+    row = np.floor(grid_T_laser[1] / grid.resolution + np.sin(theta)[beam] * along).astype(np.int64)
+    on_grid = (column >= 0) & (column < grid.width) & (row >= 0) & (row < grid.height)
+    hits = beam[on_grid][grid.occupied[row[on_grid], column[on_grid]]]
+    through = np.zeros(len(r), dtype=bool)
+    through[hits] = True
+    return through

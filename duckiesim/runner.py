@@ -297,6 +297,9 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     preflight.check_duration(config, robot.laser)
     start = None if config.start is None else np.array(config.start, dtype=float)
     changes = (config.world_changes.remove, config.world_changes.add)
+    people = config.world_changes.people
+    extras = {"move_geoms": config.world_changes.move, "people": people.count if people else 0,
+              "person_radius": people.radius_m if people else 0.2}
     rng = np.random.default_rng(config.seed)
     start_index = None
     if config.random_start:
@@ -308,7 +311,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
             raise ConfigError("random_start needs a route in the map frame (explore or a waypoint file)")
         start_index = route_driver.random_index(rng)
         start = route_driver.pose_at(start_index)
-    world = build_world(robot, config.world, start, *changes)
+    world = build_world(robot, config.world, start, *changes, **extras)
     preflight.check_kidnap(config, robot)
     if driver is None and (config.goal is not None or (config.trajectory == "explore" and "explore" not in world.routes)):
         driver = planned_driver(world, robot, config.goal)
@@ -325,8 +328,15 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
         logging.getLogger(__name__).warning("%s", warning)
     if config.world_changes.drawn:  # random clutter and removals, kept off the route
         world = build_world(robot, config.world, start, *draw_world_changes(
-            world, config.world_changes, config.seed, _route_xy(driver), _keep_clear_xy(config, world)))
-    simulation = Simulation(world, robot, rng, config.simulation, effects)
+            world, config.world_changes, config.seed, _route_xy(driver), _keep_clear_xy(config, world)), **extras)
+    crowd = None
+    if people is not None and people.count:
+        from duckiesim.crowd import Crowd
+        from duckiesim.world import reference_grid
+
+        crowd = Crowd.place(reference_grid(world, resolution=0.05), world.spawn_map_T_base[:2], people.count,
+                            people.speed_m_s, people.radius_m, people.keep_away_m, config.seed)
+    simulation = Simulation(world, robot, rng, config.simulation, effects, crowd)
     events = events_from_config(config)
     if any(isinstance(event, KidnapEvent) and event.to is None for event in events) \
             and not isinstance(driver, RouteDriver):

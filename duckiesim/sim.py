@@ -38,7 +38,7 @@ class SensorFrame:
 
 class Simulation:
     def __init__(self, world: World, robot: RobotDescription, rng: np.random.Generator,
-                 config: SimulationConfig | None = None, laser_effects: LaserEffects = IDEAL):
+                 config: SimulationConfig | None = None, laser_effects: LaserEffects = IDEAL, crowd=None):
         self.world = world
         self.robot = robot
         config = config if config is not None else SimulationConfig()
@@ -77,6 +77,12 @@ class Simulation:
                            for j in (robot.left_wheel_joint, robot.right_wheel_joint)]
         self._scan_index = 0
         self.odometry.update(*self.wheel_angles())
+        self.crowd = crowd  # crowd.Crowd: people walking (mocap bodies person_K), moved once a scan
+        if crowd is not None:
+            self._people = [self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY,
+                                                                      f"person_{k}")] for k in range(len(crowd.positions))]
+            self._place_people(crowd.positions)
+            mujoco.mj_forward(self.model, self.data)
         if self.lidar.scheduled:
             self.lidar.observe(self.data, 0)
 
@@ -123,8 +129,14 @@ class Simulation:
         self.data.qvel[self._root_dof:self._root_dof + 6] = 0.0
         mujoco.mj_forward(self.model, self.data)
 
+    def _place_people(self, positions: np.ndarray) -> None:
+        self.data.mocap_pos[self._people, :2] = positions
+        self.data.mocap_pos[self._people, 2] = 0.0
+
     def advance_to_next_scan(self) -> SensorFrame:
         """Step the physics one laser period and return the scan and odometry at its end."""
+        if self.crowd is not None:
+            self._place_people(self.crowd.step(self.robot.laser.period, self.map_T_base()[:2]))
         ctrl, ramped = self.data.ctrl, self._ramped
         remaining = self.steps_per_scan
         if self.lidar.timed:  # one step at a time: the laser casts the beams due at each

@@ -254,8 +254,9 @@ def _first_line(error: BaseException) -> str:
 def _obstacles(model: mujoco.MjModel, data: mujoco.MjData, laser_height: float) -> list[Obstacle]:
     obstacles = []
     for geom_id in range(model.ngeom):
-        if model.body_weldid[model.geom_bodyid[geom_id]] != 0 or model.geom_group[geom_id] == ROBOT_GEOM_GROUP:
-            continue
+        body = model.geom_bodyid[geom_id]
+        if model.body_weldid[body] != 0 or model.body_mocapid[body] >= 0 or model.geom_group[geom_id] == ROBOT_GEOM_GROUP:
+            continue  # moving things (the robot, people) are no part of the world's fixed geometry
         kind = model.geom_type[geom_id]
         center = data.geom_xpos[geom_id]
         rotation = data.geom_xmat[geom_id].reshape(3, 3)
@@ -290,11 +291,13 @@ def _routes(path: Path) -> dict:
 
 def build_world(robot: RobotDescription, world: str | Path | None = None,
                 start: np.ndarray | None = None, remove_geoms: tuple[str, ...] = (),
-                add_obstacles: tuple = ()) -> World:
+                add_obstacles: tuple = (), move_geoms: dict | None = None, people: int = 0,
+                person_radius: float = 0.2) -> World:
     """Compose the world and the robot at ``start`` (default: the world's spawn pose).
 
-    ``remove_geoms`` (names) / ``add_obstacles`` (``config.ExtraObstacle``) change the world
-    without changing its map (experiments).
+    ``remove_geoms`` (names) / ``add_obstacles`` (``config.ExtraObstacle``) / ``move_geoms`` (name
+    -> (dx, dy, dyaw) in the geom's body frame) change the world without changing its map
+    (experiments); ``people`` walking cylinders become mocap bodies ``person_K`` (crowd.py moves them).
     """
     path = resolve_world(world)
     spec = _load_world_spec(path)
@@ -313,6 +316,14 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
             raise WorldError(f"{path}: world_changes.add: obstacle '{extra.name}': the world has a geom of that "
                              f"name already")
         _add_obstacle(spec, extra)
+    for name, offset in (move_geoms or {}).items():
+        _move_geom(spec, path, name, offset)
+    for index in range(people):
+        from duckiesim.crowd import PERSON_HEIGHT_M
+
+        body = spec.worldbody.add_body(name=f"person_{index}", mocap=True, pos=[0.0, 0.0, -10.0])
+        body.add_geom(name=f"person_{index}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                      size=[person_radius, PERSON_HEIGHT_M / 2, 0.0], pos=[0.0, 0.0, PERSON_HEIGHT_M / 2])
     if not any(g.type == mujoco.mjtGeom.mjGEOM_PLANE for g in spec.worldbody.geoms):
         spec.worldbody.add_geom(name="duckiesim_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
     for geom in spec.geoms:
@@ -473,6 +484,22 @@ def draw_world_changes(world: World, changes, seed: int, route_xy: np.ndarray | 
         added[index] = ExtraObstacle(name=f"clutter_{index}", x=x, y=y, kind=kind, size=size, yaw=yaw)
         centres, bounds = np.vstack([centres, [[x, y]]]), np.append(bounds, bound)
     return remove, tuple(changes.add) + tuple(added[i] for i in range(clutter.count))
+
+
+def _move_geom(spec: mujoco.MjSpec, path: Path, name: str, offset) -> None:
+    geom = spec.geom(name)
+    if geom is None:
+        raise WorldError(f"{path}: world_changes.move: no geom named '{name}'")
+    dx, dy, dyaw = (float(v) for v in offset)
+    geom.pos = [geom.pos[0] + dx, geom.pos[1] + dy, geom.pos[2]]
+    if dyaw:
+        if geom.alt.type != mujoco.mjtOrientation.mjORIENTATION_QUAT:
+            raise WorldError(f"{path}: world_changes.move: geom '{name}' has its orientation as "
+                             f"{geom.alt.type.name.split('_')[-1].lower()}: move it by dx, dy only")
+        turn = np.array([np.cos(dyaw / 2), 0.0, 0.0, np.sin(dyaw / 2)])
+        result = np.zeros(4)
+        mujoco.mju_mulQuat(result, turn, np.asarray(geom.quat, dtype=float))
+        geom.quat = result
 
 
 def _add_obstacle(spec: mujoco.MjSpec, extra) -> None:
