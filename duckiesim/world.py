@@ -492,10 +492,15 @@ def _move_geom(spec: mujoco.MjSpec, path: Path, name: str, offset) -> None:
         raise WorldError(f"{path}: world_changes.move: no geom named '{name}'")
     dx, dy, dyaw = (float(v) for v in offset)
     geom.pos = [geom.pos[0] + dx, geom.pos[1] + dy, geom.pos[2]]
-    if dyaw:
-        if geom.alt.type != mujoco.mjtOrientation.mjORIENTATION_QUAT:
-            raise WorldError(f"{path}: world_changes.move: geom '{name}' has its orientation as "
-                             f"{geom.alt.type.name.split('_')[-1].lower()}: move it by dx, dy only")
+    if not dyaw:
+        return
+    if geom.alt.type == mujoco.mjtOrientation.mjORIENTATION_EULER and not np.any(geom.alt.euler[:2]):
+        # a turn about z only (a planar obstacle's): the turn adds to it, in the file's unit
+        geom.alt.euler = [0.0, 0.0, geom.alt.euler[2] + (np.degrees(dyaw) if spec.compiler.degree else dyaw)]
+    elif geom.alt.type != mujoco.mjtOrientation.mjORIENTATION_QUAT:
+        raise WorldError(f"{path}: world_changes.move: geom '{name}' has its orientation as "
+                         f"{geom.alt.type.name.split('_')[-1].lower()}: move it by dx, dy only")
+    else:
         turn = np.array([np.cos(dyaw / 2), 0.0, 0.0, np.sin(dyaw / 2)])
         result = np.zeros(4)
         mujoco.mju_mulQuat(result, turn, np.asarray(geom.quat, dtype=float))
