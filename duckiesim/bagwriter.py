@@ -5,8 +5,10 @@ MCAP chunk of 1 MB in memory).
 Topics (names and frames from the ``bag`` configuration section, REP 105 defaults):
 - ``/scan`` sensor_msgs/LaserScan in the laser frame: the description's fan (``angle_min``,
   ``angle_increment``, ``angle_max``), ``range_min`` / ``range_max``, ``scan_time`` = the period,
-  ``time_increment`` = 0 (the simulated laser casts every beam at the scan's instant: a non-zero
-  per-beam time would make a de-skewing consumer move beams that were not taken apart in time);
+  ``time_increment`` = 0 for the ideal laser (it casts every beam at the scan's instant: a
+  non-zero per-beam time would make a de-skewing consumer move beams that were not taken apart in
+  time); a swept laser (``laser_effects.sweep``) gives its own, and the header's stamp is then its
+  first beam's instant, as ROS drivers stamp a scan (the odometry and tf stay at the scan's end);
   ranges float32 as REP 117 (+inf no return, -inf closer than range_min, NaN invalid), exactly the
   run's own (scans.npz's) values.
 - ``/odom`` nav_msgs/Odometry (odom -> base): the wheel odometry at each scan; the twist is the
@@ -132,12 +134,14 @@ class LaserFields:
     range_min: float
     range_max: float
     period: float
+    time_increment: float = 0.0  # s between beams (a swept laser's)
+    first_beam_s: float = 0.0  # the first beam's instant relative to the scan's stamp (<= 0)
 
     @classmethod
-    def of_robot(cls, robot) -> "LaserFields":
+    def of_robot(cls, robot, beam_times=None) -> "LaserFields":
         laser = robot.laser
         return cls(laser.angle_min, laser.angle_increment, laser.samples, laser.range_min, laser.range_max,
-                   laser.period)
+                   laser.period, *_timing(beam_times))
 
     @classmethod
     def of_sensor(cls, sensor) -> "LaserFields":
@@ -145,7 +149,14 @@ class LaserFields:
         angles = np.asarray(sensor.angles, dtype=float)
         increment = float(angles[1] - angles[0]) if len(angles) > 1 else 0.0
         return cls(float(angles[0]), increment, len(angles), float(sensor.range_min), float(sensor.range_max),
-                   float(sensor.period))
+                   float(sensor.period), *_timing(sensor.beam_times))
+
+
+def _timing(beam_times) -> tuple[float, float]:
+    """(time_increment, first beam's offset) of evenly timed beams (zeros: an instant scan)."""
+    if beam_times is None or len(beam_times) < 2:
+        return 0.0, 0.0
+    return float(beam_times[1] - beam_times[0]), float(beam_times[0])
 
 
 def ros_time_ns(stamp: float) -> int:
@@ -305,9 +316,9 @@ class BagRecorder:
         self._write("clock_topic", ns, types["rosgraph_msgs/msg/Clock"](clock=self._time(ns)))
         ranges = np.asarray(ranges, dtype=np.float32)
         self._write("scan_topic", ns, types["sensor_msgs/msg/LaserScan"](
-            header=self._header(ns, self.laser_frame), angle_min=laser.angle_min,
-            angle_max=laser.angle_min + laser.angle_increment * (laser.beams - 1),
-            angle_increment=laser.angle_increment, time_increment=0.0, scan_time=laser.period,
+            header=self._header(ros_time_ns(stamp + laser.first_beam_s), self.laser_frame),
+            angle_min=laser.angle_min, angle_max=laser.angle_min + laser.angle_increment * (laser.beams - 1),
+            angle_increment=laser.angle_increment, time_increment=laser.time_increment, scan_time=laser.period,
             range_min=laser.range_min, range_max=laser.range_max, ranges=ranges,
             intensities=np.zeros(0, dtype=np.float32)))
         vector = types["geometry_msgs/msg/Vector3"]
@@ -364,7 +375,8 @@ def recorder_for_run(path, setup) -> BagRecorder:
     """The recorder of a simulated run (runner.Setup): its laser, extrinsic and localization map."""
     robot = setup.robot
     grid = setup.localization_map.grid if setup.localization_map is not None else None
-    return BagRecorder(path, setup.config.bag, LaserFields.of_robot(robot), robot.base_T_laser_3d, robot.laser.link,
+    return BagRecorder(path, setup.config.bag, LaserFields.of_robot(robot, setup.sensor.beam_times),
+                       robot.base_T_laser_3d, robot.laser.link,
                        grid, start_stamp=0.0)
 
 

@@ -13,13 +13,18 @@ Steps (``calibrate``):
 1. the reference's poses are paired with the log's scans (``reference.match_reference``: identical
    ranges for a corrected CARMEN log), every ``every``-th of them kept (default: all 910 of the Intel
    reference);
-2. each pose is refined by registering its real scan against the map's cell faces
-   (``grid_to_points(convention="cells")``: the surfaces of the very world the simulator casts in)
-   with the project's scan-to-map registration, started at the reference pose with a 3 cm / 1 deg
-   prior, so no coarse search; a pose whose registration fails or moves it more than 0.25 m / 3 deg
-   is dropped. On the Intel log (all 910 poses, 0.05 m map from the same poses) the refinement
-   moved the poses by a median 1.0 cm and 0.18 deg (p90 2.5 cm, 0.53 deg); 4 of the 910 failed (run
-   log of 2026-12-22, ``python -m duckiesim.calibration`` prints the figures of every run);
+2. each pose is refined by registering its real scan against the map with the project's
+   scan-to-map registration (``localization.registration``), started at the reference pose with a
+   3 cm / 1 deg prior (so no coarse search), against the map's surface points as the localizers
+   take a laser-built grid (``grid_to_points``, convention "overlap": the walls where the cells
+   say they are); a pose whose registration fails or moves it more than 0.25 m / 3 deg is dropped.
+   Registering against the cell faces instead (the world's boxes, convention "cells") moved the
+   poses more (3.5 cm median) and left the residuals wider than the reference poses did (MAD
+   2.34 cm against 2.16 cm, every 3rd pose): it fits the cells' staircase, not the laser's pose.
+   Against the surface points, on the Intel log (all 910 poses, the README's 0.05 m map from the
+   same poses), the refinement moved the poses by a median REFINE_SHIFT (p90 REFINE_P90) and
+   tightened the residuals against the world (MAD 2.16 -> 1.93 cm, every 3rd pose); REFINE_DROPPED
+   of the 910 failed and were dropped (``python -m duckiesim.calibration`` prints the figures);
 3. the log's beam fan (its ``sensor.angles``, ``range_max``) is cast at each refined laser pose
    with ``mj_multiRay`` for the true distance, the geom and its normal. The incidence is taken
    from the map's smoothed occupancy gradient at the hit (the wall's direction), not from the
@@ -441,12 +446,12 @@ class CalibrationResult:
 
 def refine_poses(grid, ranges: np.ndarray, map_T_laser: np.ndarray, angles: np.ndarray,
                  noise_stddev: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
-    """Each pose registered, with its real scan, against the map's cell faces (the world's
-    surfaces), from the pose with a small prior. (refined poses, success mask)."""
+    """Each pose registered, with its real scan, against the map's surface points (convention
+    "overlap", see the module docstring), from the pose with a small prior. (refined poses, success mask)."""
     from duckiesim.localization.registration import RegistrationConfig, get_registration
     from duckiesim.maps import grid_to_points
 
-    points = grid_to_points(grid, convention="cells")
+    points = grid_to_points(grid, convention="overlap")
     registration = get_registration(RegistrationConfig().resolved(noise_stddev, grid.resolution), points)
     prior = np.diag([REGISTRATION_PRIOR[0] ** 2, REGISTRATION_PRIOR[0] ** 2, REGISTRATION_PRIOR[1] ** 2])
     refined = np.array(map_T_laser, dtype=float)
@@ -671,7 +676,7 @@ def write_comparison(result: CalibrationResult, out_prefix) -> tuple[Path, Path]
                f"Before: the shipped `realistic` profile; after: the fit. Cost (fit objective) "
                f"{result.before_cost:.4f} -> {result.after_cost:.4f}.", "",
                _params_table(result), "", comparison_table(result),
-               "```json", json.dumps({k: v for k, v in meta.items() if k != "fit"}, indent=1, default=float), "```", ""]
+               "```json", json.dumps({**{k: v for k, v in meta.items() if k != "fit"}, "fit_evaluations": meta.get("fit", {}).get("evaluations")}, indent=1, default=float), "```", ""]
     md.write_text("\n".join(summary))
     return png, md
 

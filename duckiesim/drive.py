@@ -11,7 +11,10 @@ odometry errors in mobile robots", IEEE T-RA 1996, the UMBmark paper):
   a straight drive reads (1 + e) x its true length); ``track_error``, the track width (its E_b:
   a turn reads 1 / (1 + e) of the true angle);
 - command-dependent: ``turn_slip_per_rad_s``, wheels that skid in a turn over-count the
-  rotation by this fraction per rad/s of yaw rate (turning in place at 1.2 rad/s with 0.02: 2.4%).
+  rotation by this fraction per rad/s of yaw rate (turning in place at 1.2 rad/s with 0.02: 2.4%);
+  ``accel_slip_per_m_s2``, wheels that spin up faster than the ground moves (and skid braking)
+  over-count the distance while accelerating and under-count it while braking, by this fraction
+  per m/s^2 (0.05 at 1 m/s^2: 5% of the distance driven meanwhile).
 ``REAL_ROBOT_ENCODERS`` is a preset of all of them at the size of a small uncalibrated robot.
 """
 
@@ -53,9 +56,10 @@ class EncoderNoise:
     radius_scale_error: float = 0.0  # both wheels' radius, odometry's belief / truth - 1
     track_error: float = 0.0  # the wheel separation, odometry's belief / truth - 1
     turn_slip_per_rad_s: float = 0.0  # rotation over-counted, fraction per rad/s of yaw rate
+    accel_slip_per_m_s2: float = 0.0  # distance over-counted speeding up (under-counted braking), per m/s^2
 
     RANGES = {"noise_stddev_per_rad": (0.0, 1.0), "slip": (-0.5, 0.5), "radius_scale_error": (-0.5, 0.5),
-              "track_error": (-0.5, 0.5), "turn_slip_per_rad_s": (0.0, 0.5)}
+              "track_error": (-0.5, 0.5), "turn_slip_per_rad_s": (0.0, 0.5), "accel_slip_per_m_s2": (0.0, 0.5)}
 
     def __post_init__(self):
         from duckiesim.errors import ConfigError
@@ -94,6 +98,7 @@ class WheelOdometry:
         self._base_T_axle = np.array([geometry.axle_x, 0.0, 0.0])
         self._odom_T_axle = self._base_T_axle.copy()
         self._last_angles: np.ndarray | None = None
+        self._last_speed = 0.0  # m/s along the motion, for accel_slip_per_m_s2
 
     @property
     def odom_T_base(self) -> np.ndarray:
@@ -119,6 +124,12 @@ class WheelOdometry:
             rotation = rotation / (1.0 + noise.track_error)
         if noise.turn_slip_per_rad_s and dt is not None and dt > 0:
             rotation = rotation * (1.0 + noise.turn_slip_per_rad_s * abs(rotation) / dt)
+        if noise.accel_slip_per_m_s2 and dt is not None and dt > 0:
+            speed = distance / dt
+            # speeding up (|v| growing) over-counts, braking under-counts; the true speed's change
+            acceleration = (abs(speed) - abs(self._last_speed)) / dt
+            self._last_speed = speed
+            distance = distance * max(0.0, 1.0 + noise.accel_slip_per_m_s2 * acceleration)
         x, y, yaw = self._odom_T_axle
         heading = yaw + 0.5 * rotation
         self._odom_T_axle = np.array([x + distance * np.cos(heading), y + distance * np.sin(heading),

@@ -470,7 +470,10 @@ def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: b
         outputs.write_npz(out / "scans.npz", stamps=stamps, ranges=np.array(log.ranges, dtype=np.float32),
                           angle_min=laser.angle_min, angle_increment=laser.angle_increment,
                           range_min=laser.range_min, range_max=laser.range_max,
-                          laser_poses=np.array(log.map_T_laser).reshape(-1, 3))
+                          laser_poses=np.array(log.map_T_laser).reshape(-1, 3),
+                          # each beam's instant relative to its scan's stamp (zeros: an instant scan)
+                          beam_times=(np.zeros(laser.samples) if setup.sensor.beam_times is None
+                                      else np.asarray(setup.sensor.beam_times)))
     resolved = configuration.to_dict(setup.config)
     resolved["localizer"] = setup.localizer_name  # a localizer handed in from Python, by name
     outputs.write_yaml(out / "config.yaml", resolved)

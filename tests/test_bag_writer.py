@@ -376,3 +376,27 @@ def test_a_map_from_a_log_writes_its_scans_poses_and_map(tmp_path):
     assert durability["/map"] == "TRANSIENT_LOCAL"
     assert main(["map", "--log", str(head), "--no-progress", "--out", str(tmp_path / "again"),
                  "--bag", str(bag)]) == 2  # an existing bag is never overwritten
+
+
+def test_a_swept_laser_is_stamped_at_its_first_beam_and_read_back_with_its_beam_times(tmp_path):
+    """ROS's convention: header.stamp is the first beam's instant and beam i is time_increment x i
+    later; the bag reader turns that back into the run's beam times (what deskew uses)."""
+    from duckiesim.logs.rosbag import read_bag
+
+    config = tmp_path / "swept.yaml"
+    config.write_text(yaml.safe_dump({"laser_effects": {"sweep": True}}))
+    bag, out = tmp_path / "bag", tmp_path / "run"
+    assert main(["run", "--config", str(config), "--duration", "1", "--out", str(out), "--bag", str(bag),
+                 "--save-scans", "--no-progress", "--localizer", "none"]) == 0
+    scans = np.load(out / "scans.npz")
+    times = scans["beam_times"]
+    assert times[-1] == 0.0 and times[0] < -0.01  # mybot's 180 deg of a mirror turning once in 25 ms
+    found, _, _ = _messages(bag)
+    messages = [m for _, m in found["/scan"]]
+    increment = messages[0].time_increment
+    assert increment == pytest.approx(times[1] - times[0], rel=1e-6)
+    stamps_ns = np.array([_ns(m.header) for m in messages])
+    expected_ns = np.round((scans["stamps"] + times[0]) * 1e9).astype(np.int64)
+    np.testing.assert_array_equal(stamps_ns, expected_ns)
+    log = read_bag(bag)
+    np.testing.assert_allclose(log.sensor.beam_times, times - times[0], atol=1e-9)

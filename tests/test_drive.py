@@ -53,3 +53,27 @@ def test_encoder_noise_and_slip_make_odometry_worse():
     clean = relative_drift(np.array(clean_log.map_T_base), np.array(clean_log.odom_T_base))
     noisy = relative_drift(np.array(noisy_log.map_T_base), np.array(noisy_log.odom_T_base))
     assert noisy["drift_m"] > 3 * clean["drift_m"]
+
+
+def test_acceleration_slip_over_counts_speeding_up_and_under_counts_braking():
+    """1 m/s^2 up to 1 m/s, 1 s at it, 1 m/s^2 down: each ramp drives 0.5 m, read 5% long (up) and
+    5% short (down) with accel_slip_per_m_s2 0.05; the steady second reads true."""
+    from duckiesim.drive import DiffDriveGeometry, EncoderNoise, WheelOdometry
+
+    geometry = DiffDriveGeometry(0.1, 0.4)
+    odometry = WheelOdometry(geometry, EncoderNoise(accel_slip_per_m_s2=0.05), np.random.default_rng(0))
+    dt, travelled, readings = 0.001, 0.0, {}
+    odometry.update(0.0, 0.0)
+    for step in range(1, 3001):
+        t = step * dt
+        speed = min(t, 1.0, 3.0 - t)
+        travelled += speed * dt
+        angle = travelled / geometry.wheel_radius
+        pose = odometry.update(angle, angle, dt=dt)
+        readings[step] = (travelled, pose[0])
+    true_up, read_up = readings[1000]
+    assert true_up == pytest.approx(0.5, abs=1e-3) and read_up == pytest.approx(1.05 * true_up, rel=2e-3)
+    true_steady, read_steady = readings[2000]
+    assert read_steady - read_up == pytest.approx(true_steady - true_up, rel=1e-3)
+    true_end, read_end = readings[3000]
+    assert read_end - read_steady == pytest.approx(0.95 * (true_end - true_steady), rel=2e-3)

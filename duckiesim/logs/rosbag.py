@@ -56,6 +56,9 @@ MAGIC = {".bag": (b"#ROSBAG V2.0\n", "a ROS 1 bag (format 2.0)"), ".mcap": (b"\x
          ".db3": (b"SQLite format 3\x00", "a ROS 2 sqlite3 bag")}
 
 
+MAX_SWEEP_S = 1.0  # a LaserScan's beams spread over more than this are no sweep (a bad time_increment)
+
+
 def _frame(name: str) -> str:
     return name.strip().lstrip("/")
 
@@ -272,6 +275,7 @@ class _Collected:
         self.scan_stamps: list[int] = []
         self.ranges: list[np.ndarray] = []
         self.fan = None  # (angle_min, angle_increment, angle_max, beams, range_min, range_max, frame_id)
+        self.time_increment = 0.0  # the first scan's LaserScan.time_increment (s between beams)
         self.odom_stamps: list[int] = []
         self.odom_poses: list[tuple] = []
         self.odom_twists: list[tuple] = []
@@ -334,6 +338,7 @@ def _add_scan(path: Path, data: _Collected, message, bag_time: int) -> None:
     if data.fan is None:
         data.fan = (float(message.angle_min), float(message.angle_increment), float(message.angle_max), beams,
                     float(message.range_min), float(message.range_max), _frame(message.header.frame_id))
+        data.time_increment = float(getattr(message, "time_increment", 0.0) or 0.0)
     else:
         angle_min, increment, _, count = data.fan[:4]
         if beams != count:
@@ -534,8 +539,17 @@ def _assemble(path: Path, scan_name: str, odom_name: str | None, data: _Collecte
     not_increasing = int(np.sum(steps <= 0))
     if not_increasing:
         skipped["stamps_not_increasing (kept, dt <= 0)"] = not_increasing
+    # ROS stamps a scan at its first beam; beam i follows time_increment x i later (deskew needs it)
+    sweep = data.time_increment * (beams - 1)
+    beam_times = None
+    if data.time_increment > 0 and math.isfinite(sweep) and sweep <= MAX_SWEEP_S:
+        beam_times = data.time_increment * np.arange(beams)
+    elif data.time_increment != 0:
+        skipped[f"time_increment {data.time_increment:g} s (not a sweep of at most {MAX_SWEEP_S:g} s: beams "
+                f"taken as simultaneous)"] = 1
     sensor = SensorDescription(angles=angles, range_min=range_min, range_max=range_max,
-                               noise_stddev=DEFAULT_NOISE_STDDEV_M, period=period, base_T_laser=base_T_laser)
+                               noise_stddev=DEFAULT_NOISE_STDDEV_M, period=period, base_T_laser=base_T_laser,
+                               beam_times=beam_times)
     return RecordedLog(source=str(path), sensor=sensor, stamps=stamps, ranges=ranges, odom_T_base=odom,
                        cmd_vel=np.asarray(cmd_vel, dtype=float), log_map_T_base=None, skipped=skipped,
                        stamp_policy=(f"{scan_name} header stamps (bag time where a header has none) in bag order; "
