@@ -63,8 +63,10 @@ def bench_laser(quick: bool) -> dict:
         for direction in directions:
             mujoco.mj_ray(model, data, origin, direction, geomgroup, 1, -1, single_id)
 
+    effects_scan = _effects_scan(robot)
     repetitions = 50 if quick else 300
-    times = _interleaved({"duckiesim": lambda: lidar.scan(data, world_T_laser), "raw": raw}, repetitions)
+    times = _interleaved({"duckiesim": lambda: lidar.scan(data, world_T_laser), "raw": raw,
+                          "effects": effects_scan}, repetitions)
     loop_us = _median_us(python_loop, 3 if quick else 10)
 
     def physics_steps():
@@ -76,12 +78,41 @@ def bench_laser(quick: bool) -> dict:
         "laser_scan_us": times["duckiesim"],
         "multiray_raw_us": times["raw"],
         "laser_vs_raw_ratio": times["duckiesim"] / times["raw"],
+        # the 'realistic' profile (every effect on), a scan of a moving robot: cast, effects, encoding
+        "laser_realistic_scan_us": times["effects"],
+        "laser_realistic_vs_raw_ratio": times["effects"] / times["raw"],
         "mj_ray_python_loop_us": loop_us,
         "python_loop_vs_raw_ratio": loop_us / times["raw"],
         "physics_step_us": step_us,
         "beams": samples,
         "world_geoms": int(model.ngeom),
     }
+
+
+def _effects_scan(robot):
+    """One scan of the 'realistic' profile (every effect on) as a run takes it, the robot turning and
+    driving (so the sweep's turn and travel are applied): the laser's share of each physics step's
+    schedule and the scan's delivery."""
+    from duckiesim.laser_effects import PROFILES
+    from duckiesim.sim import Simulation
+    from duckiesim.world import build_world
+
+    simulation = Simulation(build_world(robot, "default"), robot, np.random.default_rng(0),
+                            laser_effects=PROFILES["realistic"].effects)
+    model, data, lidar = simulation.model, simulation.data, simulation.lidar
+    dof = model.jnt_dofadr[simulation.world.joint_id("root")]
+    data.qvel[dof], data.qvel[dof + 5] = 0.5, 1.0
+    mujoco.mj_forward(model, data)
+    steps, scan = simulation.steps_per_scan, [0]
+
+    def one_scan():
+        first = scan[0] * steps
+        for step in range(1, steps + 1):
+            lidar.observe(data, first + step)
+        scan[0] += 1
+        lidar.deliver(scan[0])
+
+    return one_scan
 
 
 def bench_run(quick: bool) -> dict:

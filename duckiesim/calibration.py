@@ -22,8 +22,8 @@ Steps (``calibrate``):
    poses more (3.5 cm median) and left the residuals wider than the reference poses did (MAD
    2.34 cm against 2.16 cm, every 3rd pose): it fits the cells' staircase, not the laser's pose.
    Against the surface points, on the Intel log (all 910 poses, the README's 0.05 m map from the
-   same poses), the refinement moved the poses by a median REFINE_SHIFT (p90 REFINE_P90) and
-   tightened the residuals against the world (MAD 2.16 -> 1.93 cm, every 3rd pose); REFINE_DROPPED
+   same poses), the refinement moved the poses by a median 2.0 cm and 0.26 deg (p90 4.9 cm, 0.81 deg) and
+   tightened the residuals against the world (MAD 2.16 -> 1.93 cm, every 3rd pose); 6
    of the 910 failed and were dropped (``python -m duckiesim.calibration`` prints the figures);
 3. the log's beam fan (its ``sensor.angles``, ``range_max``) is cast at each refined laser pose
    with ``mj_multiRay`` for the true distance, the geom and its normal. The incidence is taken

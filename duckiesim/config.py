@@ -139,6 +139,30 @@ class People:
 
 
 @dataclass(frozen=True)
+class Door:
+    """A sliding door in no map (duckiesim/doors.py): closed across its doorway at (x, y), turned by yaw."""
+
+    name: str
+    x: float
+    y: float
+    yaw: float = 0.0
+    width_m: float = 1.0
+    closed_s: float = 10.0
+    open_s: float = 10.0
+    travel_s: float = 1.5
+    phase_s: float = 0.0
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ConfigError("door: name must not be empty")
+        check_pose(f"door '{self.name}':", (self.x, self.y, self.yaw))
+        check_number(f"door '{self.name}': width_m", self.width_m, 0.1, 20.0, unit="m")
+        for key in ("closed_s", "open_s", "phase_s"):
+            check_number(f"door '{self.name}': {key}", getattr(self, key), 0.0, 1e6, unit="s")
+        check_number(f"door '{self.name}': travel_s", self.travel_s, 0.1, 60.0, unit="s")
+
+
+@dataclass(frozen=True)
 class WorldChanges:
     """How the simulated world differs from the shipped one (its map stays as it was).
 
@@ -152,6 +176,7 @@ class WorldChanges:
     remove_fraction: float = 0.0
     clutter: Clutter | None = None
     people: People | None = None
+    doors: tuple[Door, ...] = ()
     # obstacles moved since the map was made: geom name -> [dx, dy, dyaw] (m, m, rad)
     move: dict[str, typing.Any] = field(default_factory=dict)
 

@@ -299,7 +299,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     changes = (config.world_changes.remove, config.world_changes.add)
     people = config.world_changes.people
     extras = {"move_geoms": config.world_changes.move, "people": people.count if people else 0,
-              "person_radius": people.radius_m if people else 0.2}
+              "person_radius": people.radius_m if people else 0.2, "doors": config.world_changes.doors}
     rng = np.random.default_rng(config.seed)
     start_index = None
     if config.random_start:
@@ -336,7 +336,19 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
 
         crowd = Crowd.place(reference_grid(world, resolution=0.05), world.spawn_map_T_base[:2], people.count,
                             people.speed_m_s, people.radius_m, people.keep_away_m, config.seed)
-    simulation = Simulation(world, robot, rng, config.simulation, effects, crowd)
+    doors = None
+    if config.world_changes.doors:
+        from duckiesim.doors import DoorTimetable
+
+        given = config.world_changes.doors
+
+        def column(key):
+            return np.array([getattr(door, key) for door in given], dtype=float)
+
+        doors = DoorTimetable(tuple(door.name for door in given), np.column_stack([column("x"), column("y")]), column("yaw"), column("width_m"),
+                              column("closed_s"), column("open_s"), column("travel_s"), column("phase_s"),
+                              hold_open_m=world.robot_reach_m + 0.2)
+    simulation = Simulation(world, robot, rng, config.simulation, effects, crowd, doors)
     events = events_from_config(config)
     if any(isinstance(event, KidnapEvent) and event.to is None for event in events) \
             and not isinstance(driver, RouteDriver):

@@ -38,7 +38,8 @@ class SensorFrame:
 
 class Simulation:
     def __init__(self, world: World, robot: RobotDescription, rng: np.random.Generator,
-                 config: SimulationConfig | None = None, laser_effects: LaserEffects = IDEAL, crowd=None):
+                 config: SimulationConfig | None = None, laser_effects: LaserEffects = IDEAL, crowd=None,
+                 doors=None):
         self.world = world
         self.robot = robot
         config = config if config is not None else SimulationConfig()
@@ -78,10 +79,14 @@ class Simulation:
         self._scan_index = 0
         self.odometry.update(*self.wheel_angles())
         self.crowd = crowd  # crowd.Crowd: people walking (mocap bodies person_K), moved once a scan
+        self.doors = doors  # doors.DoorTimetable: sliding doors (mocap bodies door_NAME), moved once a scan
+        if doors is not None:
+            self._doors = [self._mocap(f"door_{name}") for name in doors.names]
+            self.data.mocap_pos[self._doors, :2] = doors.panel_centres()
         if crowd is not None:
-            self._people = [self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY,
-                                                                      f"person_{k}")] for k in range(len(crowd.positions))]
+            self._people = [self._mocap(f"person_{k}") for k in range(len(crowd.positions))]
             self._place_people(crowd.positions)
+        if crowd is not None or doors is not None:
             mujoco.mj_forward(self.model, self.data)
         if self.lidar.scheduled:
             self.lidar.observe(self.data, 0)
@@ -129,6 +134,9 @@ class Simulation:
         self.data.qvel[self._root_dof:self._root_dof + 6] = 0.0
         mujoco.mj_forward(self.model, self.data)
 
+    def _mocap(self, body: str) -> int:
+        return int(self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, body)])
+
     def _place_people(self, positions: np.ndarray) -> None:
         self.data.mocap_pos[self._people, :2] = positions
         self.data.mocap_pos[self._people, 2] = 0.0
@@ -137,6 +145,9 @@ class Simulation:
         """Step the physics one laser period and return the scan and odometry at its end."""
         if self.crowd is not None:
             self._place_people(self.crowd.step(self.robot.laser.period, self.map_T_base()[:2]))
+        if self.doors is not None:
+            self.doors.step(self.time, self.robot.laser.period, self.map_T_base()[:2])
+            self.data.mocap_pos[self._doors, :2] = self.doors.panel_centres()
         ctrl, ramped = self.data.ctrl, self._ramped
         remaining = self.steps_per_scan
         if self.lidar.timed:  # one step at a time: the laser casts the beams due at each

@@ -292,12 +292,13 @@ def _routes(path: Path) -> dict:
 def build_world(robot: RobotDescription, world: str | Path | None = None,
                 start: np.ndarray | None = None, remove_geoms: tuple[str, ...] = (),
                 add_obstacles: tuple = (), move_geoms: dict | None = None, people: int = 0,
-                person_radius: float = 0.2) -> World:
+                person_radius: float = 0.2, doors: tuple = ()) -> World:
     """Compose the world and the robot at ``start`` (default: the world's spawn pose).
 
     ``remove_geoms`` (names) / ``add_obstacles`` (``config.ExtraObstacle``) / ``move_geoms`` (name
     -> (dx, dy, dyaw) in the geom's body frame) change the world without changing its map
-    (experiments); ``people`` walking cylinders become mocap bodies ``person_K`` (crowd.py moves them).
+    (experiments); ``people`` walking cylinders become mocap bodies ``person_K`` (crowd.py moves them),
+    ``doors`` (``config.Door``) sliding panels ``door_NAME`` (doors.py).
     """
     path = resolve_world(world)
     spec = _load_world_spec(path)
@@ -324,6 +325,15 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
         body = spec.worldbody.add_body(name=f"person_{index}", mocap=True, pos=[0.0, 0.0, -10.0])
         body.add_geom(name=f"person_{index}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                       size=[person_radius, PERSON_HEIGHT_M / 2, 0.0], pos=[0.0, 0.0, PERSON_HEIGHT_M / 2])
+    for door in doors:
+        from duckiesim.doors import DOOR_HEIGHT_M, DOOR_THICKNESS_M
+
+        if spec.body(f"door_{door.name}") is not None or spec.geom(f"door_{door.name}") is not None:
+            raise WorldError(f"{path}: world_changes.doors: door '{door.name}': the world has a door_{door.name} already")
+        body = spec.worldbody.add_body(name=f"door_{door.name}", mocap=True, pos=[door.x, door.y, 0.0],
+                                       quat=[np.cos(door.yaw / 2), 0.0, 0.0, np.sin(door.yaw / 2)])
+        body.add_geom(name=f"door_{door.name}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[0.0, 0.0, DOOR_HEIGHT_M / 2],
+                      size=[door.width_m / 2, DOOR_THICKNESS_M / 2, DOOR_HEIGHT_M / 2])
     if not any(g.type == mujoco.mjtGeom.mjGEOM_PLANE for g in spec.worldbody.geoms):
         spec.worldbody.add_geom(name="duckiesim_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1])
     for geom in spec.geoms:

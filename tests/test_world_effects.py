@@ -103,3 +103,41 @@ def test_a_moved_obstacle_is_where_it_was_moved(mybot):
         build_world(mybot, "default", move_geoms={"sofa": (1, 0, 0)})
     with pytest.raises(ConfigError, match="expected \\[dx, dy, dyaw\\]"):
         from_dict(RunConfig, {"world_changes": {"move": {name: [1, 2]}}}, "test")
+
+
+def door_config(start, duration=3.0):
+    return from_dict(RunConfig, {"world": "office", "duration": duration, "start": list(start), "localizer": "none",
+                                 "world_changes": {"doors": [{"name": "middle", "x": 0.0, "y": 0.0, "width_m": 1.0,
+                                                              "closed_s": 1.0, "open_s": 1.0, "travel_s": 0.5}]}},
+                     "test")
+
+
+def test_a_door_shuts_and_opens_its_doorway_on_its_timetable():
+    """The office's middle door (x -0.5..0.5 on the y = 0 wall), seen from 2 m south: the beam straight
+    ahead ends on the panel while it is shut (0-1 s), passes into the north room while it is open
+    (1.5-2.5 s)."""
+    setup = prepare(door_config((0.0, -2.0, math.pi / 2)))
+    ahead = int(np.argmin(np.abs(setup.sensor.angles)))
+    simulation, ranges = setup.simulation, {}
+    for _ in range(120):
+        frame = simulation.advance_to_next_scan()
+        ranges[round(frame.stamp, 3)] = float(frame.ranges[ahead])
+    panel = 2.0 - 0.15 - 0.02  # the laser 0.15 m ahead of base_link; half the panel's thickness
+    assert ranges[0.5] == pytest.approx(panel, abs=0.04)
+    assert ranges[2.0] > 4.0  # through the open doorway, to the north room's far side
+    assert ranges[2.95] < ranges[2.0]  # shutting again after 2.5 s
+    assert not any(o.name.startswith("door_") for o in setup.world.obstacles)  # in no map
+
+
+def test_a_door_does_not_shut_on_the_robot():
+    from duckiesim.doors import DoorTimetable
+
+    doors = DoorTimetable(("d",), np.zeros((1, 2)), np.zeros(1), np.ones(1), np.ones(1), np.ones(1),
+                          np.full(1, 0.5), np.zeros(1), hold_open_m=0.5)
+    # shut 0-1 s, opening to 1.5, open to 2.5, due shut by 3: the robot stands in the doorway from 1 s
+    for step in range(1, 121):
+        doors.step(step * 0.025, 0.025, np.array([0.0, 0.1]) if step > 40 else np.array([5.0, 5.0]))
+    assert doors.opening[0] == 1.0  # held open
+    for step in range(121, 151):  # the robot leaves at 3 s: it shuts within its travel time (0.5 s)
+        doors.step(step * 0.025, 0.025, np.array([5.0, 5.0]))
+    assert doors.opening[0] == 0.0
