@@ -126,7 +126,7 @@ SEARCH_BOUNDS = {
     "dropout_incidence_deg": (30.0, 90.0),
     "detection_range_10pct_m": (2.0, 200.0),
     "short_return_probability": (0.0, 0.2),
-    "mixed_pixel_probability": (0.0, 1.0),
+    "mixed_pixel_probability": (0.0, 0.8),  # with short returns at most 1 (they share a draw)
 }
 FIT_ORDER = tuple(SEARCH_BOUNDS)
 

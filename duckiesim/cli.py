@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from duckiesim import interrupts
-from duckiesim.errors import DuckiesimError, caused_by_interrupt
+from duckiesim.errors import ConfigError, DuckiesimError, caused_by_interrupt
 
 EXIT_USAGE = 2
 
@@ -284,6 +284,17 @@ def _build_parser() -> argparse.ArgumentParser:
     view.add_argument("--grpc-port", type=_port, default=None, help="the data on this port (default: --port + 1)")
     view.add_argument("--bind", default=None, metavar="ADDRESS",
                       help="listen on this address only (default 127.0.0.1: this machine; 0.0.0.0: every interface)")
+
+    calibrate = commands.add_parser("calibrate", help="the simulated laser against a real log at the same poses: "
+                                                      "residuals, return rates, a fit of the static effects")
+    calibrate.add_argument("--log", required=True, help="the raw log (CARMEN .log/.gz/.xz)")
+    calibrate.add_argument("--reference", required=True, help="its corrected poses (e.g. intel.gfs.log.xz)")
+    calibrate.add_argument("--map", required=True, help="a map of the place (duckiesim map --log ... --poses ...)")
+    calibrate.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.png and PREFIX.md")
+    calibrate.add_argument("--every", type=_workers_like_count, default=1, help="every n-th reference pose (default 1)")
+    calibrate.add_argument("--seed", type=int, default=0)
+    calibrate.add_argument("--rounds", type=_workers_like_count, default=6, help="rounds of the fit's search")
+    calibrate.add_argument("--no-refine", action="store_true", help="keep the reference poses as they are")
 
     bench = commands.add_parser("bench", help="measure speed ratios in one process")
     bench.add_argument("--json", default=None, help="also write the figures as JSON")
@@ -685,6 +696,32 @@ def _cmd_view(args) -> int:
     return interrupts.exit_status()
 
 
+def _workers_like_count(text: str) -> int:
+    try:
+        count = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 1 <= count <= 10_000:
+        raise argparse.ArgumentTypeError(f"{count} is not from 1 to 10000")
+    return count
+
+
+def _cmd_calibrate(args) -> int:
+    from duckiesim import calibration
+    from duckiesim.paths import check_prefix
+
+    check_prefix(args.out, (".png", ".md"))
+    for option in ("log", "reference", "map"):
+        if not Path(getattr(args, option)).is_file():
+            raise ConfigError(f"--{option}: no such file: {getattr(args, option)}")
+    result = calibration.calibrate(args.log, args.reference, args.map, every=args.every, seed=args.seed,
+                                   rounds=args.rounds, refine=not args.no_refine,
+                                   progress=lambda message: logging.getLogger("duckiesim").info("%s", message))
+    png, md = calibration.write_comparison(result, args.out)
+    print(f"wrote {png} and {md} ({result.meta['seconds']['total']:.1f} s)")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from duckiesim.bench import run_bench
 
@@ -705,7 +742,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.verbose:
             logging.getLogger("duckiesim").setLevel(logging.INFO)
         handler = {"urdf": _cmd_urdf, "robots": _cmd_robots, "run": _cmd_run, "map": _cmd_map, "replay": _cmd_replay,
-                   "experiment": _cmd_experiment, "bench": _cmd_bench, "view": _cmd_view}[args.command]
+                   "experiment": _cmd_experiment, "bench": _cmd_bench, "view": _cmd_view,
+                   "calibrate": _cmd_calibrate}[args.command]
         return handler(args)
     except DuckiesimError as error:
         print(f"duckiesim: error: {error}", file=sys.stderr)

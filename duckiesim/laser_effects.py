@@ -89,6 +89,9 @@ class LaserEffects:
         _check_share(f"{where}.mixed_pixel_probability", self.mixed_pixel_probability)
         _check_range(f"{where}.mixed_pixel_edge_m", self.mixed_pixel_edge_m, 0.0, 1e4, "m", low_open=True)
         _check_share(f"{where}.short_return_probability", self.short_return_probability)
+        if self.short_return_probability + self.mixed_pixel_probability > 1.0:  # (they share one draw)
+            raise ConfigError(f"{where}: short_return_probability + mixed_pixel_probability must be at most 1, "
+                              f"not {self.short_return_probability + self.mixed_pixel_probability:g}")
         _check_range(f"{where}.angular_jitter_deg", self.angular_jitter_deg, 0.0, 5.0, "deg")
         if self.no_return not in NO_RETURN_CODES:
             raise ConfigError(f"{where}.no_return must be one of {', '.join(NO_RETURN_CODES)}, not {self.no_return!r}")
@@ -149,7 +152,7 @@ class SensorProfile:
 
 # The `realistic` sizes, each a typical figure of an indoor time-of-flight scanner, not one unit's:
 # 1 cm + 0.5 cm per 10 m of noise, 20% more at 60 deg incidence; returns fading past 80 deg; a
-# 10%-reflective surface seen to 12 m; 1% mixed pixels at edges and 0.1% short returns; 0.05 deg
+# 10%-reflective surface seen to 12 m; 30% of the beams at depth edges mixed, 0.1% short returns; 0.05 deg
 # of mirror jitter; a mirror turning once a scan; 5 ms from the last beam to the stamp.
 REALISTIC = LaserEffects(sweep=True, latency_s=0.005, range_noise_per_m=0.0005, incidence_noise=0.2,
                          dropout_incidence_deg=80.0, detection_range_10pct_m=12.0, default_reflectivity=0.5,
@@ -308,6 +311,8 @@ def returns(true: np.ndarray, cos_incidence: np.ndarray, geomid: np.ndarray, sur
         keep = stays if keep is None else keep * stays
     if keep is not None:
         ranges[lose >= keep] = np.nan
+    if effects.mixed_pixel_probability and len(true) > 2:
+        _mix_edges(ranges, true, hit, effects, odd)
     short_share = effects.short_return_probability
     if short_share:
         short = np.flatnonzero(odd < short_share)
@@ -315,15 +320,14 @@ def returns(true: np.ndarray, cos_incidence: np.ndarray, geomid: np.ndarray, sur
             reach = np.where(hit[short], true[short], 30.0)
             ranges[short] = np.minimum(reach, 30.0) * (odd[short] / short_share)
             hit[short] = True
-    if effects.mixed_pixel_probability and len(true) > 2:
-        _mix_edges(ranges, true, hit, effects, odd)
     ranges[~hit] = -1.0
     return ranges
 
 
 def _mix_edges(ranges, true, hit, effects, odd) -> None:
-    """A beam at a depth edge (its neighbour farther by ``mixed_pixel_edge_m``, or no return) returns,
-    with the effect's probability, a range between the two surfaces: its footprint straddles both."""
+    """A beam at a depth edge (a neighbour's surface farther by ``mixed_pixel_edge_m``; a neighbour
+    with no hit is no surface to mix with) returns, with the effect's probability, a range between
+    the two surfaces: its footprint straddles both. A return already lost stays lost."""
     far = np.where(hit, true, np.inf)
     with np.errstate(invalid="ignore"):  # inf - inf between two beams without a return: no edge
         step = np.diff(far)  # far[i + 1] - far[i]
@@ -332,7 +336,7 @@ def _mix_edges(ranges, true, hit, effects, odd) -> None:
                               (np.flatnonzero(-step > effects.mixed_pixel_edge_m) + 1, -1)):  # the previous one
         if not len(beams):
             continue
-        beams = beams[(odd[beams] > 1.0 - share) & hit[beams]]
+        beams = beams[(odd[beams] > 1.0 - share) & hit[beams] & ~np.isnan(ranges[beams])]
         behind = far[beams + neighbours]
         fraction = (1.0 - odd[beams]) / share
         finite = np.isfinite(behind)

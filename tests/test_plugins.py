@@ -128,8 +128,8 @@ def test_the_measurement_carries_no_ground_truth():
     none of the poses it gets is the true pose (the odometry lives in its own frame)."""
     allowed = {"stamp", "dt", "ranges", "sensor", "odom_T_base", "cmd_vel"}
     assert {f.name for f in dataclasses.fields(Measurement)} == allowed
-    assert {f.name for f in dataclasses.fields(SensorDescription)} == {
-        "angles", "range_min", "range_max", "noise_stddev", "period", "base_T_laser"}
+    assert {f.name for f in dataclasses.fields(SensorDescription)} == {  # beam_times: what a driver declares
+        "angles", "range_min", "range_max", "noise_stddev", "period", "base_T_laser", "beam_times"}
     _Spy.seen.clear()
     result = duckiesim.run(duckiesim.RunConfig(duration=2.0, start=(1.0, -0.5, 0.4)), progress=False, localizer=_Spy)
     truth = np.array(result.log.map_T_base)
