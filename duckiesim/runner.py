@@ -354,7 +354,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
             and not isinstance(driver, RouteDriver):
         raise ConfigError("a random kidnap needs a scripted trajectory")
     sensor = SensorDescription.from_laser(robot.laser, robot.base_T_laser, robot.laser_mirrored,
-                                          simulation.lidar.beam_times())
+                                          simulation.lidar.beam_times(), effects.range_noise_per_m)
     built, name, localization_map = build_localizer(config, robot, world, sensor, rng, localizer)
     return Setup(config, robot, world, simulation, driver, sensor, built, name, localization_map, events)
 

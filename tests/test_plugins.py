@@ -129,7 +129,8 @@ def test_the_measurement_carries_no_ground_truth():
     allowed = {"stamp", "dt", "ranges", "sensor", "odom_T_base", "cmd_vel"}
     assert {f.name for f in dataclasses.fields(Measurement)} == allowed
     assert {f.name for f in dataclasses.fields(SensorDescription)} == {  # beam_times: what a driver declares
-        "angles", "range_min", "range_max", "noise_stddev", "period", "base_T_laser", "beam_times"}
+        "angles", "range_min", "range_max", "noise_stddev", "period", "base_T_laser", "beam_times",
+        "noise_stddev_per_m"}
     _Spy.seen.clear()
     result = duckiesim.run(duckiesim.RunConfig(duration=2.0, start=(1.0, -0.5, 0.4)), progress=False, localizer=_Spy)
     truth = np.array(result.log.map_T_base)

@@ -31,13 +31,20 @@ class SensorDescription:
     # (B,) each beam's instant relative to the scan's stamp, s (LaserScan's time_increment spread
     # over the beams); None: all at the stamp (an instant scan). Deskewing a scan needs it.
     beam_times: np.ndarray | None = None
+    # range noise growing with range, m per m (a datasheet's "+-x% of the range"), on top of noise_stddev
+    noise_stddev_per_m: float = 0.0
 
     @property
     def beams(self) -> int:
         return len(self.angles)
 
+    def noise_stddev_at(self, range_m: float) -> float:
+        """The declared range noise (1 sigma) of a return at this range."""
+        return self.noise_stddev + self.noise_stddev_per_m * range_m
+
     @staticmethod
-    def from_laser(laser, base_T_laser, mirrored: bool = False, beam_times=None) -> "SensorDescription":
+    def from_laser(laser, base_T_laser, mirrored: bool = False, beam_times=None,
+                   noise_stddev_per_m: float = 0.0) -> "SensorDescription":
         """From a ``scan.LaserSpec`` and the planar extrinsic; ``mirrored``: mounted upside down
         (its beams sweep clockwise in the planar frame); ``beam_times`` as the field (all zero: None)."""
         angles = np.asarray(laser.angles, dtype=float)
@@ -46,7 +53,8 @@ class SensorDescription:
         return SensorDescription(-angles if mirrored else angles, float(laser.range_min),
                                  float(laser.range_max), float(laser.noise_stddev), float(laser.period),
                                  np.asarray(base_T_laser, dtype=float),
-                                 None if beam_times is None else np.asarray(beam_times, dtype=float))
+                                 None if beam_times is None else np.asarray(beam_times, dtype=float),
+                                 float(noise_stddev_per_m))
 
 
 @dataclass(frozen=True, eq=False)

@@ -72,7 +72,10 @@ class _ScanToMapEkf(Localizer):
         # built it) toward free space
         self.map_points = grid_to_points(self.grid, surface_offset_m=localization_map.surface_pull_back_m)
         self.registration = get_registration(
-            config.registration.resolved(context.sensor.noise_stddev, self.grid.resolution,
+            # one noise figure for every beam: the declared noise at half the range (a noise growing
+            # with range sized at 1 cm gated a low-cost unit's far half out: lost for 7 s of 60)
+            config.registration.resolved(context.sensor.noise_stddev_at(0.5 * context.sensor.range_max),
+                                         self.grid.resolution,
                                          localization_map.surface_stddev_m),
             self.map_points)
         self._extent = _map_extent(self.map_points)

@@ -68,6 +68,8 @@ def _floats(values) -> list:
 _INT_LIMITS = {"kiss_max_iterations": 10_000, "refine_max_iterations": 10_000, "normal_neighbors": 1000}
 
 
+RMS_LIMIT_SIGMAS = 5.0  # a registration's RMS residual may reach this many range noise stddevs
+
 @dataclass(frozen=True)
 class RegistrationConfig:
     """Everything that tunes scan-to-map registration. Lengths in m, angles in rad."""
@@ -131,7 +133,7 @@ class RegistrationConfig:
     min_points: int = 30
     min_correspondences: int = 20  # an absolute floor for a 3-DoF fit (shares judge the rest: 60 rejected 180-beam corridor scans)
     min_inlier_share: float = 0.2  # unmapped clutter and people take a share of the beams; the gate judges the rest
-    max_rms_residual_m: float = 0.05
+    max_rms_residual_m: float = 0.05  # (or RMS_LIMIT_SIGMAS range noise stddevs, if more: a noisier laser)
 
     # --- conditioning / unconstrained directions ---
     yaw_lever_m: float = 1.0  # yaw is compared with translation as arc length at this radius
@@ -638,8 +640,9 @@ class ScanToMapRegistration:
             reason = f"only {num} correspondences (< {config.min_correspondences})"
         elif inlier_share < config.min_inlier_share:
             reason = f"inlier share {inlier_share:.2f} < {config.min_inlier_share:.2f}"
-        elif rms > config.max_rms_residual_m:
-            reason = f"RMS residual {rms:.3f} m > {config.max_rms_residual_m:.3f} m"
+        elif rms > max(config.max_rms_residual_m, RMS_LIMIT_SIGMAS * config.range_noise_stddev_m):
+            limit = max(config.max_rms_residual_m, RMS_LIMIT_SIGMAS * config.range_noise_stddev_m)
+            reason = f"RMS residual {rms:.3f} m > {limit:.3f} m"
         elif not constrained:
             reason = "the scan constrains no direction"
         else:
