@@ -463,8 +463,12 @@ def _print_summary(result) -> None:
                                                          "drives on)" if metrics.get("ended_by_collision") else ""),
               file=sys.stderr)
     elif metrics.get("ended_early") and not result.interrupted:
-        print(f"duckiesim: note: the route ended after {metrics['sim_seconds']:.1f} s of the "
-              f"{metrics['requested_seconds']:g} s asked for (a looping route drives on: loop: true)", file=sys.stderr)
+        from duckiesim.trajectories import RECORDED_SUFFIXES
+
+        recorded = Path(str(result.config.trajectory)).suffix in RECORDED_SUFFIXES
+        print(f"duckiesim: note: the {'recording' if recorded else 'route'} ended after {metrics['sim_seconds']:.1f} s "
+              f"of the {metrics['requested_seconds']:g} s asked for"
+              + ("" if recorded else " (a looping route drives on: loop: true)"), file=sys.stderr)
 
 
 LOG_MAP_REFUSES = ("world", "start", "trajectory", "teleop", "duration", "seed")  # a world's options, not a log's

@@ -227,6 +227,7 @@ class RunConfig:
     sensor_profile: str = "ideal"
     # the profile's effects, key by key (laser_effects.LaserEffects; every default: the ideal laser)
     laser_effects: dict[str, typing.Any] = field(default_factory=dict)
+    laser_rate_hz: float | None = None  # scans at this rate instead of the sensor's (None: its own)
     map: str | None = None  # ROS map yaml; None: the world's shipped map
     trajectory: str = "figure8"
     goal: tuple[float, float] | None = None  # drive there on a path planned for the robot (instead of trajectory)
@@ -276,6 +277,8 @@ class RunConfig:
         from duckiesim import laser_effects
 
         laser_effects.resolve_effects(self.sensor_profile, self.laser_effects)  # every key checked here
+        if self.laser_rate_hz is not None:
+            check_number("laser_rate_hz", self.laser_rate_hz, 0.1, 1000.0, unit="Hz")
         if self.laser is not None and (not isinstance(self.laser, str) or not self.laser.strip()):
             raise ConfigError(f"laser must name one of the robot's ray sensors, not {show(self.laser)}")
         from duckiesim.localization import registry

@@ -292,17 +292,32 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     duration against the laser, a kidnap's target): every fault is found here, before any file."""
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()},
                        config.laser)
-    robot = dataclasses.replace(robot, laser=laser_effects.profile(config.sensor_profile).apply(robot.laser))
+    laser = laser_effects.profile(config.sensor_profile).apply(robot.laser)
+    if config.laser_rate_hz is not None:  # scans kept at this rate (a logger's, say), not the sensor's
+        laser = dataclasses.replace(laser, update_rate=config.laser_rate_hz)
+    robot = dataclasses.replace(robot, laser=laser)
     effects = laser_effects.resolve_effects(config.sensor_profile, config.laser_effects)
     preflight.check_duration(config, robot.laser)
     start = None if config.start is None else np.array(config.start, dtype=float)
+    if driver is None and config.goal is None and not config.teleop:
+        from duckiesim.trajectories import recorded_path
+
+        driver = recorded_path(config.trajectory)  # a recorded trajectory starts where it did
+        if driver is not None:
+            driver.axle_x = robot.axle_x
+            if start is None:
+                start = driver.pose_at(0)
     changes = (config.world_changes.remove, config.world_changes.add)
     people = config.world_changes.people
     extras = {"move_geoms": config.world_changes.move, "people": people.count if people else 0,
               "person_radius": people.radius_m if people else 0.2, "doors": config.world_changes.doors}
     rng = np.random.default_rng(config.seed)
     start_index = None
-    if config.random_start:
+    if config.random_start and driver is not None and hasattr(driver, "reference_at"):  # a recorded path
+        start_index = driver.random_index(rng)
+        start = driver.pose_at(start_index)
+        driver.resume_at(start_index)
+    elif config.random_start:
         if driver is not None or config.trajectory in ("square", "figure8"):
             raise ConfigError("random_start needs a route in the map frame (explore or a waypoint file)")
         probe = build_world(robot, config.world, None, *changes)

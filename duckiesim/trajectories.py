@@ -252,6 +252,105 @@ def bump_driver(clear_ahead_m: float) -> TimedDriver:
     return TimedDriver([(approach + BUMP_PUSH_S, BUMP_SPEED, 0.0), (BUMP_BACK_S, -BUMP_SPEED, 0.0), (1.0, 0.0, 0.0)])
 
 
+class RecordedPathDriver:
+    """Drives a recorded trajectory in time (a TUM file or a corrected CARMEN log, map frame): at
+    simulated time t the robot is steered onto the recording's pose at its first stamp + t, with the
+    recording's own speeds as feed-forward (Kanayama et al. 1990's tracking law: stops, turns in place
+    and speed changes happen when they happened). The recording's poses are taken as the robot's
+    centre of rotation, its axle's midpoint (``axle_x`` ahead of base_link): a robot whose base_link
+    sits elsewhere then turns in place where the recording did. Its path is a polyline too, so
+    random starts and kidnaps work on it."""
+
+    keep_running = False
+    GAIN_ALONG = 2.0  # 1/s
+    GAIN_ACROSS = 8.0  # 1/m^2
+    GAIN_HEADING = 3.0  # 1/m
+
+    def __init__(self, stamps: np.ndarray, map_T_base: np.ndarray, label: str, max_speed: float = 1.5,
+                 max_turn_rate: float = 3.0):
+        order = np.argsort(stamps, kind="stable")
+        stamps, poses = np.asarray(stamps, dtype=float)[order], np.asarray(map_T_base, dtype=float)[order]
+        keep = np.concatenate([[True], np.diff(stamps) > 1e-6])  # repeated stamps: the first pose
+        self.stamps, self.poses = stamps[keep] - stamps[keep][0], poses[keep]
+        if len(self.stamps) < 2:
+            raise ConfigError(f"trajectory {label}: a recorded path needs at least two poses at distinct stamps")
+        self.yaw = np.unwrap(self.poses[:, 2])
+        self.label = label
+        self.max_speed, self.max_turn_rate = max_speed, max_turn_rate
+        self.path = self.poses[:, :2]
+        self.route = Route(waypoints=((0.0, 0.0), (1.0, 1.0)), loop=False, frame="map")
+        self.finished = False
+        self._offset = 0.0  # s into the recording at simulated time 0 (resume_at moves it)
+        self.axle_x = 0.0  # the driven robot's axle midpoint, ahead of its base_link (runner sets it)
+
+    @property
+    def duration(self) -> float:
+        return float(self.stamps[-1])
+
+    def reference_at(self, t: float) -> tuple[np.ndarray, float, float]:
+        """(pose, v, w) of the recording at ``t`` s after its start (pose interpolated, velocities of
+        the segment t falls in)."""
+        stamps = self.stamps
+        index = int(np.clip(np.searchsorted(stamps, t, side="right") - 1, 0, len(stamps) - 2))
+        span = stamps[index + 1] - stamps[index]
+        fraction = float(np.clip((t - stamps[index]) / span, 0.0, 1.0))
+        a, b = self.poses[index], self.poses[index + 1]
+        yaw = self.yaw[index] + fraction * (self.yaw[index + 1] - self.yaw[index])
+        pose = np.array([a[0] + fraction * (b[0] - a[0]), a[1] + fraction * (b[1] - a[1]), se2.wrap_angle(yaw)])
+        motion = se2.between(a, b)
+        return pose, float(motion[0] / span), float((self.yaw[index + 1] - self.yaw[index]) / span)
+
+    def pose_at(self, index: int) -> np.ndarray:
+        """The base_link pose that puts the robot's axle on the recording's pose ``index``."""
+        return se2.compose(self.poses[int(index)], np.array([-self.axle_x, 0.0, 0.0]))
+
+    def random_index(self, rng: np.random.Generator, away_from=None, min_distance: float = 0.0) -> int:
+        candidates = np.arange(len(self.poses) - 1)
+        if away_from is not None:
+            far = np.linalg.norm(self.path[candidates] - np.asarray(away_from)[:2], axis=1) >= min_distance
+            candidates = candidates[far] if far.any() else candidates
+        return int(rng.choice(candidates))
+
+    def resume_at(self, index: int) -> None:
+        self._offset = float(self.stamps[int(index)])
+        self.finished = False
+
+    def close(self) -> None:
+        pass
+
+    def command(self, t: float, map_T_base: np.ndarray) -> tuple[float, float]:
+        t = t + self._offset
+        if self.finished or t > self.duration:
+            self.finished = True
+            return 0.0, 0.0
+        reference, v_ref, w_ref = self.reference_at(t)
+        map_T_axle = se2.compose(map_T_base, np.array([self.axle_x, 0.0, 0.0]))
+        ex, ey, _ = se2.between(map_T_axle, reference)
+        heading = se2.wrap_angle(reference[2] - map_T_base[2])
+        v = v_ref * math.cos(heading) + self.GAIN_ALONG * ex
+        w = w_ref + v_ref * (self.GAIN_ACROSS * ey + self.GAIN_HEADING * math.sin(heading)) \
+            + (self.GAIN_HEADING * heading if abs(v_ref) < 0.05 else 0.0)  # standing: turn onto its heading
+        return (float(np.clip(v, -self.max_speed, self.max_speed)),
+                float(np.clip(w, -self.max_turn_rate, self.max_turn_rate)))
+
+
+RECORDED_SUFFIXES = (".tum", ".txt", ".gz", ".xz", ".log")
+
+
+def recorded_path(trajectory: str) -> RecordedPathDriver | None:
+    """A TUM file or a corrected CARMEN log given as a trajectory (None: not one)."""
+    path = Path(trajectory)
+    if path.suffix not in RECORDED_SUFFIXES or not path.is_file():
+        return None
+    from duckiesim.reference import load_reference
+
+    try:
+        reference = load_reference(path)
+    except ConfigError as error:
+        raise ConfigError(f"trajectory {path}: {str(error).removeprefix(f'--reference {path}: ')}") from None
+    return RecordedPathDriver(reference.stamps, reference.map_T_base, str(path))
+
+
 def load_route_file(path: Path) -> Route:
     from duckiesim.config import load_yaml
 
@@ -267,6 +366,8 @@ def make_driver(trajectory: str, start_map_T_base: np.ndarray, world_routes: dic
     elif trajectory in world_routes:
         route = Route.from_dict(world_routes[trajectory], f"{world_source} routes: {trajectory}")
         points = np.array(route.waypoints)
+    elif (recorded := recorded_path(trajectory)) is not None:
+        return recorded
     elif trajectory.endswith((".yaml", ".yml")) or Path(trajectory).exists():
         route = load_route_file(Path(trajectory))
         points = np.array(route.waypoints)
