@@ -52,8 +52,8 @@ def test_the_robot_drives_the_recording_in_time(tmp_path):
     assert error.max() < 0.05  # (the stop: 3 cm of overshoot while the wheels brake)
     heading = np.abs(np.degrees(np.angle(np.exp(1j * (truth[:, 2] - recorded_at[:, 2])))))
     assert np.percentile(heading[steady], 95) < 3.0
-    standing = (log.stamps > 10.6) & (log.stamps < 11.8)
-    assert np.ptp(truth[standing, 0]) < 0.01  # it stood when the recording did
+    standing = (log.stamps > 11.4) & (log.stamps < 11.95)  # (after the braking overshoot is taken back)
+    assert np.ptp(truth[standing, 0]) < 0.005  # it stood when the recording did
 
 
 def test_a_random_start_on_a_recording_starts_there_in_its_time(tmp_path):
