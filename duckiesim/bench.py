@@ -103,12 +103,10 @@ def _effects_scan(robot):
     dof = model.jnt_dofadr[simulation.world.joint_id("root")]
     data.qvel[dof], data.qvel[dof + 5] = 0.5, 1.0
     mujoco.mj_forward(model, data)
-    steps, scan = simulation.steps_per_scan, [0]
+    steps, scan, due = simulation.steps_per_scan, [0], lidar.cast_step()
 
-    def one_scan():
-        first = scan[0] * steps
-        for step in range(1, steps + 1):
-            lidar.observe(data, first + step)
+    def one_scan():  # as Simulation.advance_to_next_scan casts: once a period, at its cast step
+        lidar.observe(data, scan[0] * steps + (due or steps))
         scan[0] += 1
         lidar.deliver(scan[0])
 

@@ -244,11 +244,13 @@ class BeamDraws:
     whether the return is lost, and one that decides a short return (below its probability p, where
     it also places it: u / p is uniform) or a mixed pixel (above 1 - p)."""
 
-    def __init__(self, rng: np.random.Generator, samples: int):
+    def __init__(self, rng: np.random.Generator, samples: int, jitter: bool = False):
         self.rng = rng
         self._normal = np.empty((DRAW_BLOCK, samples))
         self._uniform = np.empty((DRAW_BLOCK, 2, samples))
+        self._jitter = np.empty((DRAW_BLOCK, samples)) if jitter else None
         self._row = DRAW_BLOCK
+        self._jitter_row = DRAW_BLOCK
 
     def next(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(noise, lose, odd) for one scan."""
@@ -259,6 +261,15 @@ class BeamDraws:
         row = self._row
         self._row += 1
         return self._normal[row], self._uniform[row, 0], self._uniform[row, 1]
+
+    def next_jitter(self) -> np.ndarray:
+        """Standard normals for one cast's beam directions (a stream of their own blocks: a cast and
+        its delivery happen at different steps)."""
+        if self._jitter_row == DRAW_BLOCK:
+            self.rng.standard_normal(out=self._jitter)
+            self._jitter_row = 0
+        self._jitter_row += 1
+        return self._jitter[self._jitter_row - 1]
 
 
 @dataclass

@@ -13,15 +13,18 @@ rest of their instant (so only the laser's travel within half a step, 1 mm at 1 
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
-from duckiesim import laser_effects
+from duckiesim import laser_effects, laser_kernel
 from duckiesim.laser_effects import IDEAL, LaserEffects
 from duckiesim.scan import LaserSpec
 from duckiesim.world import ROBOT_GEOM_GROUP
 
 NOISE_BLOCK = 64
+USE_KERNEL = laser_kernel.AVAILABLE  # (tests switch it off to check the two agree)
 TRANSPARENT_GEOM_GROUP = 4  # geoms a material makes transparent: masked out of the pass-through cast
 
 
@@ -103,6 +106,10 @@ class Lidar:
         snapshot x the physics step; after ``mj_step`` the kinematics are those of the step's start)."""
         self._schedule.observe(data, snapshot)
 
+    def cast_step(self) -> int:
+        """Which physics step of each scan period (0: its end) a scan is cast after."""
+        return (-self._schedule.lag) % self._schedule.steps
+
     def deliver(self, scan_index: int) -> np.ndarray:
         """The scan stamped at ``scan_index`` laser periods, its beams all cast (float32, REP 117)."""
         return self._schedule.deliver(scan_index)
@@ -156,7 +163,25 @@ class _Schedule:
             self._local[:, 0], self._local[:, 1] = np.cos(self.angles), np.sin(self.angles)
         self._world_T_base = np.eye(4)
         self._origin = np.zeros(3)
-        self._draws = laser_effects.BeamDraws(rng, spec.samples)
+        self._draws = laser_effects.BeamDraws(rng, spec.samples, jitter=bool(self.jitter))
+        self._no_jitter = np.zeros(spec.samples)
+        self._cos, self._sin = np.cos(self.angles), np.sin(self.angles)
+        self.compiled = USE_KERNEL  # the effects as one compiled pass (laser_kernel), else numpy
+        self._tree_root = int(model.body_rootid[root_body]) if root_body >= 0 else 0
+        self._velocity = np.zeros(3)
+        self._lever = np.zeros(3)
+        self._work = np.empty((2, spec.samples))
+        self._hit = np.empty(spec.samples, dtype=bool)
+        self._settings = laser_kernel.settings(
+            noise_stddev=spec.noise_stddev, noise_mean=spec.noise_mean, range_noise_per_m=effects.range_noise_per_m,
+            incidence_noise=effects.incidence_noise,
+            fade_cos=math.cos(math.radians(effects.dropout_incidence_deg)) if effects.dropout_incidence_deg < 90.0
+            else 0.0, detection_range=effects.detection_range_10pct_m or 0.0,
+            softness=laser_effects.DETECTION_SOFTNESS, reference_reflectivity=laser_effects.REFERENCE_REFLECTIVITY,
+            short_share=effects.short_return_probability, mixed_share=effects.mixed_pixel_probability,
+            mixed_edge=effects.mixed_pixel_edge_m, resolution=spec.range_resolution, range_min=spec.range_min,
+            range_max=spec.range_max, no_return=spec.range_max if effects.no_return == "max" else np.inf,
+            swept=self.swept, use_dropout=bool(effects.materials and self.surfaces.dropout.any()))
 
     def observe(self, data, snapshot: int) -> None:
         first = not self.started  # the run's first state: also the scans due before it (none earlier)
@@ -169,21 +194,26 @@ class _Schedule:
             self.pending[due] = self._cast(data)
 
     def _cast(self, data) -> tuple:
+        """(dist, geomid, normal, vec, velocity) of one cast: what ``deliver`` makes the scan of."""
         spec, samples = self.spec, self.spec.samples
         world_T_base = self._world_T_base
         world_T_base[:3, :3] = data.xmat[self.root_body].reshape(3, 3)
         world_T_base[:3, 3] = data.xpos[self.root_body]
         world_T_laser = world_T_base @ self.base_T_laser
         self._origin[:] = world_T_laser[:3, 3]
-        yaw_rate = float(data.cvel[self.root_body][2])  # world z, at this state
-        local = self._local
-        if self.jitter or (self.swept and yaw_rate):
-            angles = self.angles + yaw_rate * self.offsets if self.swept else self.angles.copy()
-            if self.jitter:
-                angles += self.rng.standard_normal(samples) * self.jitter
-            np.cos(angles, out=local[:, 0])
-            np.sin(angles, out=local[:, 1])
-        vec = local @ world_T_laser[:3, :3].T  # the laser's yaw rate is the base's: a planar laser
+        yaw_rate = float(data.cvel[self.root_body][2]) if self.swept else 0.0  # world z, at this state
+        jitter = self._draws.next_jitter() if self.jitter else self._no_jitter
+        rotation = world_T_laser[:3, :3]  # the laser's yaw rate is the base's: a planar laser
+        if self.compiled:
+            vec = np.empty((samples, 3))
+            laser_kernel.directions(self._cos, self._sin, self.offsets, yaw_rate, jitter, self.jitter, rotation, vec)
+        else:
+            local = self._local
+            if self.jitter or yaw_rate:
+                angles = self.angles + yaw_rate * self.offsets + jitter * self.jitter
+                np.cos(angles, out=local[:, 0])
+                np.sin(angles, out=local[:, 1])
+            vec = local @ rotation.T
         geomid = np.empty(samples, dtype=np.int32)
         dist = np.empty(samples)
         normal = np.empty((samples, 3))
@@ -198,36 +228,40 @@ class _Schedule:
             specular = np.abs(np.einsum("ij,ij->i", normal, vec)) > np.cos(np.radians(laser_effects.SPECULAR_DEG))
             passes = on_glass & ~(specular & (reflects < self.surfaces.reflectivity[geomid]))
             geomid[passes], dist[passes], normal[passes] = through[0][passes], through[1][passes], through[2][passes]
-        facing = np.einsum("ij,ij->i", normal, vec)  # cos of the incidence, negative (the normal faces the beam)
+        velocity = np.zeros(3)
         if self.swept:
-            # the laser's travel from the cast to each beam's instant, projected on the hit surface's
-            # normal, shortens or lengthens the beam by that over the incidence's cosine
-            along = normal @ _point_velocity(self.model, data, self.root_body, self._origin)
-            along *= self.offsets
-            np.divide(along, facing, out=along, where=dist >= 0.0)
-            dist -= along * (dist >= 0.0)  # r' = r - (n . travel) / (n . u)
-        return dist, geomid, np.abs(facing)
+            np.subtract(self._origin, data.subtree_com[self._tree_root], out=self._lever)
+            laser_kernel.point_velocity(data.cvel[self.root_body], self._lever, velocity)
+        return dist, geomid, normal, vec, velocity
 
     def deliver(self, scan_index: int) -> np.ndarray:
         cast = self.pending.pop(scan_index, None)
         if cast is None:  # cannot happen: every scan's cast state precedes its stamp
             raise RuntimeError(f"laser scan {scan_index} was not cast")
-        dist, geomid, cos = cast
+        dist, geomid, normal, vec, velocity = cast
         spec, effects = self.spec, self.effects
-        ranges = laser_effects.returns(dist, cos, geomid, self.surfaces, effects, spec.noise_stddev,
-                                       spec.noise_mean, self._draws.next())
+        draws = self._draws.next()
+        no_return = spec.range_max if effects.no_return == "max" else np.inf
+        if self.compiled:
+            out = np.empty(spec.samples, dtype=np.float32)
+            laser_kernel.scan(dist, geomid, normal, vec, self.offsets, velocity, self.surfaces.reflectivity,
+                              self.surfaces.dropout, self._settings, *draws, self._work, self._hit, out)
+            return out
+        facing = np.einsum("ij,ij->i", normal, vec)  # cos of the incidence, negative (the normal faces the beam)
+        if self.swept:
+            # the laser's travel from the cast to each beam's instant, projected on the hit surface's
+            # normal, shortens or lengthens the beam by that over the incidence's cosine
+            along = normal @ velocity
+            along *= self.offsets
+            np.divide(along, facing, out=along, where=dist >= 0.0)
+            dist = dist - along * (dist >= 0.0)  # r' = r - (n . travel) / (n . u)
+        ranges = laser_effects.returns(dist, np.abs(facing), geomid, self.surfaces, effects, spec.noise_stddev,
+                                       spec.noise_mean, draws)
         lost = ~(ranges >= 0.0)  # NaN (lost) and -1 (no hit)
         if spec.range_resolution > 0:
             ranges = np.rint(ranges / spec.range_resolution) * spec.range_resolution
-        ranges[lost | (ranges > spec.range_max)] = spec.range_max if effects.no_return == "max" else np.inf
+        ranges[lost | (ranges > spec.range_max)] = no_return
         ranges[ranges < spec.range_min] = -np.inf
         return ranges.astype(np.float32)
 
 
-def _point_velocity(model, data, body: int, point: np.ndarray) -> np.ndarray:
-    """World-frame velocity of a point fixed to a body, at the state of the body's kinematics."""
-    velocity = np.zeros(6)  # [angular, linear at the body's frame origin], world axes
-    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, body, velocity, 0)
-    (wx, wy, wz), linear = velocity[:3], velocity[3:]
-    rx, ry, rz = point - data.xpos[body]
-    return linear + np.array([wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx])

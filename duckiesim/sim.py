@@ -90,6 +90,8 @@ class Simulation:
             mujoco.mj_forward(self.model, self.data)
         if self.lidar.scheduled:
             self.lidar.observe(self.data, 0)
+        # the physics step (within a scan period) whose state a scan is cast from: one a period
+        self._cast_step = self.lidar.cast_step() if self.lidar.scheduled else 0
 
     @property
     def time(self) -> float:
@@ -158,7 +160,7 @@ class Simulation:
                     ramped += np.clip(self._target - ramped, -max_change, max_change)
                     ctrl[:] = ramped + self._servo_integral
                 mujoco.mj_step(self.model, self.data)
-                if step:  # (the first step's state is the last scan's end, already cast)
+                if step and step == self._cast_step:  # (step 0's state is the last scan's end, already seen)
                     self.lidar.observe(self.data, first + step)
             remaining = 0
         if np.any(ramped != self._target):
@@ -181,7 +183,8 @@ class Simulation:
         mujoco.mj_kinematics(self.model, self.data)  # xpos/xmat lag qpos by one step otherwise
         world_T_laser = self.world_T_laser()
         if self.lidar.scheduled:
-            self.lidar.observe(self.data, self._scan_index * self.steps_per_scan)
+            if self._cast_step == 0:
+                self.lidar.observe(self.data, self._scan_index * self.steps_per_scan)
             ranges = self.lidar.deliver(self._scan_index)
         else:
             ranges = self.lidar.scan(self.data, world_T_laser)

@@ -276,3 +276,27 @@ def test_deskew_removes_the_sweeps_bias_at_1_m_per_s():
     assert with_deskew["speed"] > 0.9
     assert with_deskew["ate"] < 0.01
     assert without["ate"] > 1.5 * with_deskew["ate"]
+
+
+@pytest.mark.parametrize("effects", [le.PROFILES["realistic"].effects,
+                                     le.LaserEffects(sweep=True, no_return="max", short_return_probability=0.05,
+                                                     mixed_pixel_probability=0.5, detection_range_10pct_m=3.0,
+                                                     materials=(le.Material("box*", reflectivity=0.05, dropout=0.3),))])
+def test_the_compiled_scan_is_the_numpy_one(mybot, monkeypatch, effects):
+    """laser_kernel's one pass over the beams gives the scans laser_effects.returns gives (the same
+    draws, every effect), in the default world with the robot driving and turning."""
+    from duckiesim import laser_kernel, lidar
+
+    if not laser_kernel.AVAILABLE:
+        pytest.skip("numba is not installed: the numpy path is the only one")
+    scans = {}
+    for compiled in (True, False):
+        monkeypatch.setattr(lidar, "USE_KERNEL", compiled)
+        simulation = Simulation(build_world(mybot, "default"), mybot, np.random.default_rng(9), laser_effects=effects)
+        assert simulation.lidar._schedule.compiled is compiled
+        simulation.set_cmd_vel(0.6, 1.2)
+        scans[compiled] = np.array([simulation.advance_to_next_scan().ranges for _ in range(60)])
+    one, other = scans[True], scans[False]
+    np.testing.assert_array_equal(np.isfinite(one), np.isfinite(other))
+    np.testing.assert_array_equal(one[~np.isfinite(one)], other[~np.isfinite(other)])
+    np.testing.assert_allclose(one[np.isfinite(one)], other[np.isfinite(other)], atol=1e-6)
