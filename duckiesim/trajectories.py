@@ -146,6 +146,15 @@ END_TOLERANCE_M = 0.2  # a route without a loop ends this close to its last poin
 END_POINTS = int(END_TOLERANCE_M / DENSIFY_SPACING_M)  # ... once the path's closest point is this near its end
 
 
+def random_path_index(path: np.ndarray, rng: np.random.Generator, away_from=None, min_distance: float = 0.0) -> int:
+    """A random point of a polyline but its last (at least ``min_distance`` from ``away_from`` where any is)."""
+    candidates = np.arange(len(path) - 1)
+    if away_from is not None:
+        far = np.linalg.norm(path[candidates] - np.asarray(away_from)[:2], axis=1) >= min_distance
+        candidates = candidates[far] if far.any() else candidates
+    return int(rng.choice(candidates))
+
+
 class PurePursuit:
     """Follows a polyline at constant speed; turns in place when the target is behind it."""
 
@@ -169,11 +178,7 @@ class PurePursuit:
 
     def random_index(self, rng: np.random.Generator, away_from=None, min_distance: float = 0.0) -> int:
         """A random point of the path (at least ``min_distance`` from ``away_from``)."""
-        candidates = np.arange(len(self.path) - 1)
-        if away_from is not None:
-            far = np.linalg.norm(self.path[candidates] - np.asarray(away_from)[:2], axis=1) >= min_distance
-            candidates = candidates[far] if far.any() else candidates
-        return int(rng.choice(candidates))
+        return random_path_index(self.path, rng, away_from, min_distance)
 
     def resume_at(self, index: int) -> None:
         """Carry on from point ``index`` (after the robot was put there)."""
@@ -305,11 +310,7 @@ class RecordedPathDriver:
         return se2.compose(self.poses[int(index)], np.array([-self.axle_x, 0.0, 0.0]))
 
     def random_index(self, rng: np.random.Generator, away_from=None, min_distance: float = 0.0) -> int:
-        candidates = np.arange(len(self.poses) - 1)
-        if away_from is not None:
-            far = np.linalg.norm(self.path[candidates] - np.asarray(away_from)[:2], axis=1) >= min_distance
-            candidates = candidates[far] if far.any() else candidates
-        return int(rng.choice(candidates))
+        return random_path_index(self.path, rng, away_from, min_distance)
 
     def resume_at(self, index: int) -> None:
         self._offset = float(self.stamps[int(index)])
