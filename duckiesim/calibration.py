@@ -488,9 +488,14 @@ def calibrate(log_path, reference_path, map_yaml, every: int = 1, seed: int = 0,
     real = np.array(log.ranges[scans], dtype=float)
     angles = np.asarray(log.sensor.angles, dtype=float)
     say(f"{len(scans)} reference poses paired with the log's scans ({match.method}), every {every}")
+    paired = np.flatnonzero(match.matched)
+    paired = paired[np.argsort(match.index[paired], kind="stable")]
+    odometry = [odometry_errors(log.stamps[paired], reference.map_T_base[match.index[paired]],
+                                log.odom_T_base[paired], window) for window in ODOMETRY_WINDOWS_S]
     grid = load_map(map_yaml)
     timings = {"read": time.perf_counter() - started}
-    meta = {"log": str(log_path), "reference": str(reference_path), "map": str(map_yaml), "every": every,
+    meta = {"odometry": odometry, "log": str(log_path), "reference": str(reference_path), "map": str(map_yaml),
+            "every": every,
             "seed": seed, "reference_poses": int(len(reference)), "poses_paired": int(len(scans)),
             "beams": int(len(angles)), "range_max_m": float(log.sensor.range_max)}
     if refine:
@@ -531,6 +536,62 @@ def calibrate(log_path, reference_path, map_yaml, every: int = 1, seed: int = 0,
     meta["seconds"] = timings
     return CalibrationResult(before_params, result.params, real_stats, before, after, compare(real_stats, before),
                              compare(real_stats, after), objective(real_stats, before), result.cost, meta)
+
+
+ODOMETRY_WINDOWS_S = (3.0, 30.0)  # the reference's own few cm weigh on the short window, hardly on the long
+
+
+def odometry_errors(stamps: np.ndarray, map_T_base: np.ndarray, odom_T_base: np.ndarray,
+                    window_s: float) -> dict:
+    """The odometry's error over windows of about ``window_s`` (consecutive poses that far apart):
+    the relative motion it reports against the reference's (or the truth's). Translation error per
+    metre driven, rotation error per radian turned and per metre driven (sums over the windows
+    that move at least 5 cm, or turn at least 0.05 rad)."""
+    stamps = np.asarray(stamps, dtype=float)
+    keep = [0]
+    for index in range(1, len(stamps)):
+        if stamps[index] - stamps[keep[-1]] >= window_s:
+            keep.append(index)
+    moved = turned = shift_error = turn_error = 0.0
+    moved_turn_error = 0.0
+    for a, b in zip(keep[:-1], keep[1:]):
+        true = se2.between(map_T_base[a], map_T_base[b])
+        measured = se2.between(odom_T_base[a], odom_T_base[b])
+        distance, rotation = math.hypot(true[0], true[1]), abs(float(true[2]))
+        error_xy = math.hypot(measured[0] - true[0], measured[1] - true[1])
+        error_yaw = abs(float(se2.wrap_angle(measured[2] - true[2])))
+        if distance >= 0.05:
+            moved, shift_error, moved_turn_error = moved + distance, shift_error + error_xy, moved_turn_error + error_yaw
+        if rotation >= 0.05:
+            turned, turn_error = turned + rotation, turn_error + error_yaw
+    return {"window_s": window_s, "windows": len(keep) - 1, "driven_m": moved, "turned_rad": turned,
+            "translation_error_per_m": shift_error / moved if moved else float("nan"),
+            "rotation_error_per_rad": turn_error / turned if turned else float("nan"),
+            "rotation_error_rad_per_m": moved_turn_error / moved if moved else float("nan")}
+
+
+def run_odometry_errors(run_dir) -> list[dict]:
+    """``odometry_errors`` of a duckiesim run (its groundtruth.tum and odometry.tum)."""
+    from duckiesim.tum import read_tum
+
+    stamps, truth = read_tum(Path(run_dir) / "groundtruth.tum")
+    _, odometry = read_tum(Path(run_dir) / "odometry.tum")
+    return [odometry_errors(stamps, truth, odometry, window) for window in ODOMETRY_WINDOWS_S]
+
+
+def odometry_table(real: list[dict], simulated: list[dict] | None = None) -> str:
+    rows = ["| window | translation error per metre, real" + (" / simulated" if simulated else "")
+            + " | rotation error per radian | rotation error per metre driven |", "|---|---|---|---|"]
+    for index, stats_ in enumerate(real):
+        others = [stats_] + ([simulated[index]] if simulated else [])
+
+        def pair(key, scale=1.0, digits=3):
+            return " / ".join(f"{scale * s[key]:.{digits}f}" for s in others)
+
+        rows.append(f"| {stats_['window_s']:g} s ({stats_['windows']} windows, {stats_['driven_m']:.0f} m) | "
+                    f"{pair('translation_error_per_m', 100, 1)}% | {pair('rotation_error_per_rad', 100, 1)}% | "
+                    f"{pair('rotation_error_rad_per_m')} rad/m |")
+    return "\n".join(rows)
 
 
 def _range_resolution(ranges: np.ndarray) -> float:
@@ -675,8 +736,13 @@ def write_comparison(result: CalibrationResult, out_prefix) -> tuple[Path, Path]
                f"W1 and KS between the real and simulated residuals clipped to +-{CLIP_M:g} m. "
                f"Before: the shipped `realistic` profile; after: the fit. Cost (fit objective) "
                f"{result.before_cost:.4f} -> {result.after_cost:.4f}.", "",
-               _params_table(result), "", comparison_table(result),
-               "```json", json.dumps({**{k: v for k, v in meta.items() if k != "fit"}, "fit_evaluations": meta.get("fit", {}).get("evaluations")}, indent=1, default=float), "```", ""]
+               _params_table(result), "", comparison_table(result)]
+    if meta.get("odometry"):
+        summary += ["### The log's odometry against the reference"
+                    + (" (and a simulated run's against its truth)" if meta.get("run_odometry") else ""), "",
+                    odometry_table(meta["odometry"], meta.get("run_odometry")), ""]
+    recorded = {**{k: v for k, v in meta.items() if k != "fit"}, "fit_evaluations": meta.get("fit", {}).get("evaluations")}
+    summary += ["```json", json.dumps(recorded, indent=1, default=float), "```", ""]
     md.write_text("\n".join(summary))
     return png, md
 

@@ -295,6 +295,9 @@ def _build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--seed", type=int, default=0)
     calibrate.add_argument("--rounds", type=_workers_like_count, default=6, help="rounds of the fit's search")
     calibrate.add_argument("--no-refine", action="store_true", help="keep the reference poses as they are")
+    calibrate.add_argument("--compare-run", default=None, metavar="RUN_DIR",
+                           help="a duckiesim run (say, along the log's reference: --trajectory REF) whose odometry "
+                                "errors go beside the log's")
 
     bench = commands.add_parser("bench", help="measure speed ratios in one process")
     bench.add_argument("--json", default=None, help="also write the figures as JSON")
@@ -718,10 +721,19 @@ def _cmd_calibrate(args) -> int:
     for option in ("log", "reference", "map"):
         if not Path(getattr(args, option)).is_file():
             raise ConfigError(f"--{option}: no such file: {getattr(args, option)}")
+    run_odometry = None
+    if args.compare_run is not None:
+        for name in ("groundtruth.tum", "odometry.tum"):
+            if not (Path(args.compare_run) / name).is_file():
+                raise ConfigError(f"--compare-run {args.compare_run}: no {name} there (a duckiesim run's folder)")
+        run_odometry = calibration.run_odometry_errors(args.compare_run)  # a bad file: one line, its own
     result = calibration.calibrate(args.log, args.reference, args.map, every=args.every, seed=args.seed,
                                    rounds=args.rounds, refine=not args.no_refine,
                                    progress=lambda message: logging.getLogger("duckiesim").info("%s", message))
+    if run_odometry is not None:
+        result.meta["run_odometry"] = run_odometry
     png, md = calibration.write_comparison(result, args.out)
+    print(calibration.odometry_table(result.meta["odometry"], run_odometry))
     print(f"wrote {png} and {md} ({result.meta['seconds']['total']:.1f} s)")
     return 0
 

@@ -132,3 +132,18 @@ def test_the_comparison_is_written(room, tmp_path):
     assert png.stat().st_size > 10_000
     text = md.read_text()
     assert "| 0-1 m |" in text and "| 75-90 deg |" in text and "noise_stddev" in text
+
+
+def test_odometry_errors_per_metre_and_per_radian():
+    """A straight drive read 5% long and a turn in place read 10% large: the rates say so."""
+    from duckiesim.calibration import odometry_errors
+
+    stamps = np.arange(0.0, 60.0, 0.2)
+    straight = np.column_stack([0.5 * stamps, np.zeros_like(stamps), np.zeros_like(stamps)])
+    errors = odometry_errors(stamps, straight, straight * [1.05, 1.0, 1.0], window_s=3.0)
+    assert errors["translation_error_per_m"] == pytest.approx(0.05, rel=1e-6)
+    assert errors["rotation_error_rad_per_m"] == pytest.approx(0.0, abs=1e-12)
+    turning = np.column_stack([np.zeros_like(stamps), np.zeros_like(stamps), 0.3 * stamps])
+    errors = odometry_errors(stamps, turning, turning * [1.0, 1.0, 1.1], window_s=3.0)
+    assert errors["rotation_error_per_rad"] == pytest.approx(0.1, rel=1e-6)
+    assert errors["windows"] == 19 and np.isnan(errors["translation_error_per_m"])
