@@ -97,11 +97,6 @@ class LaserEffects:
             raise ConfigError(f"{where}.no_return must be one of {', '.join(NO_RETURN_CODES)}, not {self.no_return!r}")
 
     @property
-    def timed(self) -> bool:
-        """Beams are cast at instants other than the scan's stamp (sweep or latency)."""
-        return self.sweep or self.latency_s > 0.0
-
-    @property
     def active(self) -> bool:
         return self != IDEAL
 

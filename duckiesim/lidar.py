@@ -96,11 +96,6 @@ class Lidar:
         np.copyto(ranges, -np.inf, where=mask)
         return ranges.astype(np.float32)
 
-    @property
-    def timed(self) -> bool:
-        """Beams are cast during the physics steps (``observe`` after each), not at the scan's end."""
-        return self.scheduled and self.effects.timed
-
     def observe(self, data: mujoco.MjData, snapshot: int) -> None:
         """Cast the beams due at this state: ``snapshot`` counts physics steps (its instant is
         snapshot x the physics step; after ``mj_step`` the kinematics are those of the step's start)."""

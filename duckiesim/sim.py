@@ -90,7 +90,7 @@ class Simulation:
             mujoco.mj_forward(self.model, self.data)
         if self.lidar.scheduled:
             self.lidar.observe(self.data, 0)
-        # the physics step (within a scan period) whose state a scan is cast from: one a period
+        # the physics step within a scan period after which a scan is cast (0: at the period's end)
         self._cast_step = self.lidar.cast_step() if self.lidar.scheduled else 0
 
     @property
@@ -143,26 +143,10 @@ class Simulation:
         self.data.mocap_pos[self._people, :2] = positions
         self.data.mocap_pos[self._people, 2] = 0.0
 
-    def advance_to_next_scan(self) -> SensorFrame:
-        """Step the physics one laser period and return the scan and odometry at its end."""
-        if self.crowd is not None:
-            self._place_people(self.crowd.step(self.robot.laser.period, self.map_T_base()[:2]))
-        if self.doors is not None:
-            self.doors.step(self.time, self.robot.laser.period, self.map_T_base()[:2])
-            self.data.mocap_pos[self._doors, :2] = self.doors.panel_centres()
+    def _step(self, count: int) -> None:
+        """``count`` physics steps, the wheel targets ramping one step at a time while they change."""
         ctrl, ramped = self.data.ctrl, self._ramped
-        remaining = self.steps_per_scan
-        if self.lidar.timed:  # one step at a time: the laser casts the beams due at each
-            max_change = self.wheel_acceleration * self.timestep
-            first = self._scan_index * self.steps_per_scan
-            for step in range(remaining):
-                if np.any(ramped != self._target):
-                    ramped += np.clip(self._target - ramped, -max_change, max_change)
-                    ctrl[:] = ramped + self._servo_integral
-                mujoco.mj_step(self.model, self.data)
-                if step and step == self._cast_step:  # (step 0's state is the last scan's end, already seen)
-                    self.lidar.observe(self.data, first + step)
-            remaining = 0
+        remaining = count
         if np.any(ramped != self._target):
             max_change = self.wheel_acceleration * self.timestep
             while remaining and np.any(ramped != self._target):
@@ -172,6 +156,22 @@ class Simulation:
                 remaining -= 1
         if remaining:
             mujoco.mj_step(self.model, self.data, remaining)  # at the target: no ramp to apply
+
+    def advance_to_next_scan(self) -> SensorFrame:
+        """Step the physics one laser period and return the scan and odometry at its end."""
+        if self.crowd is not None:
+            self._place_people(self.crowd.step(self.robot.laser.period, self.map_T_base()[:2]))
+        if self.doors is not None:
+            self.doors.step(self.time, self.robot.laser.period, self.map_T_base()[:2])
+            self.data.mocap_pos[self._doors, :2] = self.doors.panel_centres()
+        ctrl, ramped = self.data.ctrl, self._ramped
+        if self._cast_step:  # a swept or late scan is cast from a state within the period
+            # (after n steps the kinematics are the state n - 1 steps in: MuJoCo's one-step lag)
+            self._step(self._cast_step + 1)
+            self.lidar.observe(self.data, self._scan_index * self.steps_per_scan + self._cast_step)
+            self._step(self.steps_per_scan - self._cast_step - 1)
+        else:
+            self._step(self.steps_per_scan)
         # The servos' integral action, once a scan: a load (the yaw moment of a centre of mass off
         # the axle, which a free-swivelling caster cannot take) costs a velocity servo a steady
         # error of load / kv; a motor controller's integrator removes it, as this does.
