@@ -5,10 +5,10 @@ hit at all) is ``+inf``; a return closer than ``range_min`` is ``-inf``. Valid r
 Gaussian noise with the spec's mean and stddev, then are quantized to the spec's resolution.
 The robot's own geoms (``ROBOT_GEOM_GROUP``) are masked out, so the robot never sees itself.
 
-With ``laser_effects`` (duckiesim.laser_effects) the scan goes through a real laser's effects.
-A swept or late scan is cast over the physics steps: after each step the beams whose instants
-fall nearest that step's state are cast from it, their directions turned by the yaw rate for the
-rest of their instant (so only the laser's travel within half a step, 1 mm at 1 m/s, is left out).
+With ``laser_effects`` (duckiesim.laser_effects) the scan goes through a real laser's effects. A
+swept or late scan is cast once, from the physics state nearest the middle of its sweep (see
+``_Schedule``), its beams' directions and ranges moved to each beam's own instant; the effects
+then run as one compiled pass over the beams (``laser_kernel``), or in numpy without numba.
 """
 
 from __future__ import annotations

@@ -1,0 +1,28 @@
+# The Intel Research Lab as a simulated world, driven along GMapping's corrected path, with the laser
+# and odometry calibrated against the real log (README: Figures, Realism). Paths are relative to the
+# repository; out/intel.yaml is the map of the real lab:
+#   duckiesim map --log data/intel/intel.log.xz --poses data/intel/intel.gfs.log.xz --out out/intel
+world: out/intel.yaml
+trajectory: data/intel/intel.gfs.log.xz
+# a TurtleBot3-sized robot (the lab's passages are narrower than mybot's swing turning in place)
+robot: tests/robots/burger_like_description/urdf/burger_like.urdf.xacro
+packages: {burger_like_description: tests/robots/burger_like_description}
+# the log's laser: a SICK LMS 291's fan, its scans kept at the log's 5 Hz
+sensor_profile: sick-lms
+laser_rate_hz: 5.0
+on_collision: continue
+# `duckiesim calibrate` on the whole log (904 poses): the fit's incidence noise, detection range,
+# short returns and mixed pixels; its range noise per metre (at the search's bound, 0.01: it stands
+# in for the map's and the reference's errors, which grow the real residuals with range) halved
+laser_effects:
+  incidence_noise: 0.55
+  dropout_incidence_deg: 90.0
+  detection_range_10pct_m: 8.8
+  short_return_probability: 0.05
+  mixed_pixel_probability: 0.46
+  range_noise_per_m: 0.005
+# wheel odometry sized so that its rotation error per radian over 30 s windows (19.7%) is the real
+# log's (19.0%; `duckiesim calibrate ... --compare-run RUN`)
+simulation:
+  encoders: {noise_stddev_per_rad: 0.005, slip: 0.001, radius_scale_error: 0.03, track_error: -0.01,
+             turn_slip_per_rad_s: 0.005}
