@@ -2,6 +2,9 @@
 # and odometry calibrated against the real log (README: Figures, Realism). Paths are relative to the
 # repository; out/intel.yaml is the map of the real lab:
 #   duckiesim map --log data/intel/intel.log.xz --poses data/intel/intel.gfs.log.xz --out out/intel
+#   duckiesim run --config examples/sim-vs-real/intel-sim.yaml --localizer ekf-icp --duration 2700 --out out/sim
+# The localizer gets the world's own map: the calibrated laser already carries that map's error
+# against the real walls (a map the simulated laser builds would carry it twice: README).
 world: out/intel.yaml
 trajectory: data/intel/intel.gfs.log.xz
 # a TurtleBot3-sized robot (the lab's passages are narrower than mybot's swing turning in place)
