@@ -37,6 +37,16 @@ class DoorTimetable:
     def __post_init__(self):
         self.opening = np.array([self._scheduled(i, 0.0) for i in range(len(self.centres))])
 
+    @staticmethod
+    def of(doors, hold_open_m: float) -> "DoorTimetable":
+        """From ``config.Door`` entries."""
+        def column(key):
+            return np.array([getattr(door, key) for door in doors], dtype=float)
+
+        return DoorTimetable(tuple(door.name for door in doors), np.column_stack([column("x"), column("y")]),
+                             column("yaw"), column("width_m"), column("closed_s"), column("open_s"),
+                             column("travel_s"), column("phase_s"), hold_open_m=hold_open_m)
+
     def _scheduled(self, index: int, time: float) -> float:
         closed, opened, travel = self.closed_s[index], self.open_s[index], self.travel_s[index]
         t = (time + self.phase_s[index]) % (closed + opened + 2 * travel)

@@ -123,8 +123,8 @@ class _Schedule:
     A scan is cast once, at the physics state nearest the middle of its sweep: each beam's direction
     is turned by the yaw rate to its own instant, and its range moved by the laser's travel to that
     instant along the surface's normal (exact on a flat surface; a beam within the travel, about
-    6 mm at 1 m/s, of an edge is the one it misplaces). One cast a scan costs what an ideal scan
-    costs, where a cast per physics step cost 7x that.
+    6 mm at 1 m/s, of an edge is the one it misplaces). A cast per physics step instead cost 3.6x
+    as much, for the same ATE.
     """
 
     def __init__(self, model, spec: LaserSpec, effects: LaserEffects, steps_per_scan: int, root_body: int,
@@ -163,7 +163,6 @@ class _Schedule:
         self._cos, self._sin = np.cos(self.angles), np.sin(self.angles)
         self.compiled = USE_KERNEL  # the effects as one compiled pass (laser_kernel), else numpy
         self._tree_root = int(model.body_rootid[root_body]) if root_body >= 0 else 0
-        self._velocity = np.zeros(3)
         self._lever = np.zeros(3)
         self._work = np.empty((2, spec.samples))
         self._hit = np.empty(spec.samples, dtype=bool)

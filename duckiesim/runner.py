@@ -29,7 +29,7 @@ from duckiesim.metrics import (collision_metrics, cpu_metrics, health_metrics, k
                                trajectory_metrics)
 from duckiesim.robot import RobotDescription, load_robot
 from duckiesim.sim import Simulation
-from duckiesim.trajectories import Driver, RouteDriver, bump_driver, make_driver
+from duckiesim.trajectories import Driver, RecordedPathDriver, RouteDriver, bump_driver, make_driver
 from duckiesim.viz import NullViz, Viz
 from duckiesim.world import World, build_world, clear_distance_ahead, draw_world_changes
 
@@ -313,7 +313,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
               "person_radius": people.radius_m if people else 0.2, "doors": config.world_changes.doors}
     rng = np.random.default_rng(config.seed)
     start_index = None
-    if config.random_start and driver is not None and hasattr(driver, "reference_at"):  # a recorded path
+    if config.random_start and isinstance(driver, RecordedPathDriver):
         start_index = driver.random_index(rng)
         start = driver.pose_at(start_index)
         driver.resume_at(start_index)
@@ -355,14 +355,7 @@ def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> 
     if config.world_changes.doors:
         from duckiesim.doors import DoorTimetable
 
-        given = config.world_changes.doors
-
-        def column(key):
-            return np.array([getattr(door, key) for door in given], dtype=float)
-
-        doors = DoorTimetable(tuple(door.name for door in given), np.column_stack([column("x"), column("y")]), column("yaw"), column("width_m"),
-                              column("closed_s"), column("open_s"), column("travel_s"), column("phase_s"),
-                              hold_open_m=world.robot_reach_m + 0.2)
+        doors = DoorTimetable.of(config.world_changes.doors, hold_open_m=world.robot_reach_m + 0.2)
     simulation = Simulation(world, robot, rng, config.simulation, effects, crowd, doors)
     events = events_from_config(config)
     if any(isinstance(event, KidnapEvent) and event.to is None for event in events) \

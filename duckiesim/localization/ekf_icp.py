@@ -108,7 +108,8 @@ class _ScanToMapEkf(Localizer):
         dt = self._checked_dt(measurement.dt)
         self._step_dt = dt
         motion = self._predict(measurement, dt)
-        self._twist = np.asarray(motion, dtype=float) / dt if dt > 0.0 else np.zeros(3)
+        if self._beam_times is not None:  # (only a swept scan's deskew needs the twist)
+            self._twist = np.asarray(motion, dtype=float) / dt if dt > 0.0 else np.zeros(3)
         rejected_before = self.rejected
         self._travel_m += math.hypot(motion[0], motion[1])
         self._turn_rad += abs(float(motion[2]))
@@ -195,11 +196,9 @@ class _ScanToMapEkf(Localizer):
         ranges = np.asarray(ranges, dtype=float)
         if ranges.shape != self.angles.shape:
             return scan_to_points(ranges, self.angles)
-        valid = np.isfinite(ranges)
-        if np.count_nonzero(valid) == len(valid) and self._beam_times is None:
-            if not np.any(ranges >= self._range_max):
-                return (self._beam_directions * ranges).T
-        valid &= ranges < self._range_max
+        valid = np.isfinite(ranges) & (ranges < self._range_max)
+        if self._beam_times is None and valid.all():
+            return (self._beam_directions * ranges).T
         points = (self._beam_directions[:, valid] * ranges[valid]).T
         if self._beam_times is not None:
             points = deskew(points, self._beam_times[valid], self._twist, self.base_T_laser)

@@ -299,6 +299,7 @@ class ScanToMapRegistration:
         self._map_variance = config.map_surface_stddev ** 2 * leverage2 + 1e-12
         self._residual_gate2 = config.inlier_residual_sigmas ** 2
         self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
+        self._max_rms_m = max(config.max_rms_residual_m, RMS_LIMIT_SIGMAS * config.range_noise_stddev_m)
         self._min_incidence_variance = self._sigma_range2 * config.min_incidence_cos ** 2
         self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
         self._num_groups = int(self._map_groups.max()) + 1
@@ -640,9 +641,8 @@ class ScanToMapRegistration:
             reason = f"only {num} correspondences (< {config.min_correspondences})"
         elif inlier_share < config.min_inlier_share:
             reason = f"inlier share {inlier_share:.2f} < {config.min_inlier_share:.2f}"
-        elif rms > max(config.max_rms_residual_m, RMS_LIMIT_SIGMAS * config.range_noise_stddev_m):
-            limit = max(config.max_rms_residual_m, RMS_LIMIT_SIGMAS * config.range_noise_stddev_m)
-            reason = f"RMS residual {rms:.3f} m > {limit:.3f} m"
+        elif rms > self._max_rms_m:
+            reason = f"RMS residual {rms:.3f} m > {self._max_rms_m:.3f} m"
         elif not constrained:
             reason = "the scan constrains no direction"
         else:
