@@ -356,10 +356,15 @@ def build_world(robot: RobotDescription, world: str | Path | None = None,
     # The velocity servos' damping (kv) taken implicitly: on a light wheel (a 30 g tyre, 2e-5 kg m^2)
     # the explicit Euler step is unstable at any kv that holds the speed under load.
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    # Sleeping on, with no tree ever allowed to sleep: MuJoCo then skips the static bodies in
+    # every step's kinematics (a 2,800-box map world: 24 -> 2 us a step), and nothing that moves
+    # is ever frozen.
+    spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
     try:
         model = spec.compile()
     except Exception as error:
         raise WorldError(f"{path}: does not compile with the robot: {str(error).strip().splitlines()[0]}") from None
+    model.tree_sleep_policy[:] = mujoco.mjtSleepPolicy.mjSLEEP_NEVER
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     obstacles = _obstacles(model, data, float(robot.base_T_laser_3d[2, 3]))

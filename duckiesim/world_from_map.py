@@ -5,24 +5,18 @@ with axis-aligned rectangles (so a 2000 x 2000 building map stays within a few t
 extrudes each into a 0.5 m box, and puts the spawn site at the free spot farthest from any wall or
 unknown cell. Unknown cells get no walls: the map says nothing about them.
 
-The boxes are grouped into static bodies of at most ``BODY_LEAF`` boxes by a k-d split of their
-centres (``walls="bodies"``). ``mj_multiRay`` tests every geom of the world body on every ray
-(3.4 us per geom per 720-beam scan), but a body's geoms only on the rays that meet its bounding
-sphere: with 64 boxes a body, a 2,800-box building scans in 2.55 ms instead of 5.50 ms, the
-Intel lab map in 4.1 ms instead of 10.2 ms (``duckiesim.laser_cost`` has the measurements, and
-the options not kept). The ranges are the same boxes' ranges. Static bodies cost the physics
-step a broad phase (77 us against 41 us for 2,800 boxes): per 40 Hz scan, with 12.5 steps,
-3.5 ms against 6.0 ms.
-
-The world's obstacles (``world.World.obstacles``: drawing, mapping, clutter) are read from the
-compiled model; ``duckiesim.world`` takes those of geoms on the world body, so the walls are
-grouped only when it also takes the geoms of bodies welded to the world (probed once); until then
-the walls stay on the world body (``walls="boxes"``), as before.
+The boxes stay on the world body (``walls="boxes"``). With MuJoCo 4.2 a 720-beam scan of a
+2,800-box building costs 1.9x the default world's (4.0.1: 5.50 ms, 29x), and with sleeping on
+(``duckiesim.world``) the physics step skips the static geoms' kinematics: 26 us a step against
+80 us for the same boxes grouped 64 to a static body by a k-d split of their centres
+(``walls="bodies"``, kept as a measured option: its scan is 5% cheaper, its broad phase 10x
+dearer). ``duckiesim.laser_cost`` has the measurements. The world's obstacles
+(``world.World.obstacles``: drawing, mapping, clutter) are read from the compiled model, the
+geoms of the world body and of static bodies alike.
 """
 
 from __future__ import annotations
 
-import functools
 from pathlib import Path
 
 import mujoco
@@ -36,14 +30,12 @@ from duckiesim.maps import OccupancyGrid, free_spot, load_map, occupied_rectangl
 WALL_HEIGHT = 0.5
 SPAWN_CLEARANCE_M = 0.35  # the robot's footprint reaches 0.25 m from base_link, plus a margin
 BODY_LEAF = 64  # boxes a body holds at most (measured: 16-512; 64 scans fastest, see laser_cost)
-WALLS = ("bodies", "boxes")
+WALLS = ("boxes", "bodies")
 
 
-def spec_from_map(yaml_path: Path | str, walls: str | None = None) -> mujoco.MjSpec:
-    """The world of a map: ``walls`` "bodies" (grouped into static bodies), "boxes" (all on the
-    world body), or None: "bodies" where the world's obstacles include static bodies' geoms."""
-    if walls is None:
-        walls = "bodies" if static_bodies_are_obstacles() else "boxes"
+def spec_from_map(yaml_path: Path | str, walls: str = "boxes") -> mujoco.MjSpec:
+    """The world of a map: ``walls`` "boxes" (all on the world body, the default) or "bodies"
+    (grouped into static bodies)."""
     if walls not in WALLS:
         raise ValueError(f"walls must be one of {WALLS}, got {walls!r}")
     grid = load_map(yaml_path, require_occupied=True)
@@ -105,18 +97,3 @@ def kd_groups(rectangles: np.ndarray, leaf: int) -> list[np.ndarray]:
         order = index[np.argsort(centres[index, int(np.argmax(spread))], kind="stable")]
         pending += [order[len(order) // 2:], order[:len(order) // 2]]
     return groups
-
-
-@functools.cache
-def static_bodies_are_obstacles() -> bool:
-    """Whether ``duckiesim.world`` takes the geoms of static bodies (welded to the world) as the
-    world's obstacles, as it does the world body's: a box in a static body, compiled, asked."""
-    from duckiesim import world
-
-    spec = mujoco.MjSpec()
-    spec.worldbody.add_body(name="probe", pos=[1.0, 0.0, 0.0]).add_geom(
-        type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.1, 0.1, WALL_HEIGHT / 2], pos=[0.0, 0.0, WALL_HEIGHT / 2])
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
-    return len(world._obstacles(model, data, WALL_HEIGHT / 2)) == 1

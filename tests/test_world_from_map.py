@@ -17,7 +17,7 @@ from duckiesim.runner import build_localizer
 from duckiesim.scan import scan_to_points
 from duckiesim.sim import Simulation
 from duckiesim.world import build_world, reference_grid
-from duckiesim.world_from_map import kd_groups, spec_from_map, static_bodies_are_obstacles
+from duckiesim.world_from_map import kd_groups, spec_from_map
 
 
 def test_world_from_a_shipped_map_steps_and_scans_like_the_grid(mybot):
@@ -213,9 +213,17 @@ def test_a_map_worlds_obstacles_are_its_rectangles(mybot, tmp_path, origin):
     np.testing.assert_allclose([o.center_xy for o in walls], expected, atol=1e-9)
     np.testing.assert_allclose([o.half_size_xy for o in walls], 0.5 * (rectangles[:, 2:] - rectangles[:, :2]), atol=1e-12)
     np.testing.assert_allclose([np.cos(o.yaw - origin[2]) for o in walls], 1.0)
-    # grouped in bodies exactly when the world lists the geoms of static bodies as obstacles
-    bodies = sum(1 for body in spec_from_map(save_map(grid, tmp_path / "again")).bodies if body.name.startswith("walls_"))
-    assert (bodies > 0) == static_bodies_are_obstacles()
+    # the walls on the world body by default; grouped in static bodies, the same obstacles
+    assert not any(body.name.startswith("walls_") for body in spec_from_map(save_map(grid, tmp_path / "again")).bodies)
+    with walls_variant("bodies"):
+        grouped = build_world(mybot, save_map(grid, tmp_path / "grouped"))
+    assert any(mujoco.mj_id2name(grouped.model, mujoco.mjtObj.mjOBJ_BODY, b).startswith("walls_")
+               for b in range(1, grouped.model.nbody) if mujoco.mj_id2name(grouped.model, mujoco.mjtObj.mjOBJ_BODY, b))
+    by_name = {o.name: o for o in grouped.obstacles}
+    assert set(by_name) == {o.name for o in world.obstacles}
+    for obstacle in world.obstacles:
+        np.testing.assert_allclose(by_name[obstacle.name].center_xy, obstacle.center_xy, atol=1e-9)
+        np.testing.assert_allclose(by_name[obstacle.name].half_size_xy, obstacle.half_size_xy, atol=1e-12)
 
 
 def test_walls_are_grouped_in_compact_bodies():
