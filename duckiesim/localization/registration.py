@@ -45,9 +45,13 @@ from scipy.spatial import cKDTree
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
+from duckiesim.localization import registration_kernel
 from duckiesim.localization.surface_lookup import MAX_TABLE_CELLS, SurfaceLookup, table_cells
 
 FINE_STAGE_MODES = ("always", "after-coarse", "never")
+# the per-point arithmetic as compiled loops (registration_kernel), else numpy (tests switch it off
+# to hold the two equal)
+USE_KERNEL = registration_kernel.AVAILABLE
 SURFACE_LOOKUP_MODES = ("table", "kd-tree")
 
 
@@ -267,6 +271,7 @@ def get_registration(config: RegistrationConfig, map_points_xy: np.ndarray) -> S
 # yaw column of their Jacobian, so that rows 0-5 are the two Jacobians (J and the tangent's)
 _NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_STDDEV = range(11)
 _TABLE_ROWS = 11
+_NO_LOOKUP = np.zeros(0, dtype=np.int32)  # the compiled linearization's "no table: the indices are given"
 
 
 class ScanToMapRegistration:
@@ -301,6 +306,10 @@ class ScanToMapRegistration:
         self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
         self._max_rms_m = max(config.max_rms_residual_m, RMS_LIMIT_SIGMAS * config.range_noise_stddev_m)
         self._min_incidence_variance = self._sigma_range2 * config.min_incidence_cos ** 2
+        # _constrained_directions' thresholds, for the compiled weighing: the smallest information,
+        # the least share of the largest, the least ratio to the information noisy normals fake
+        self._direction_limits = np.array([1.0 / config.max_constrained_stddev_m ** 2,
+                                           config.min_relative_information, config.min_information_over_normal_noise])
         self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
         self._num_groups = int(self._map_groups.max()) + 1
         # an independent sample error moves the sample along its own normal, so it reaches the
@@ -308,6 +317,8 @@ class ScanToMapRegistration:
         self._signed_leverage = surface.leverage * np.einsum(
             "md,mkd->mk", surface.normal, surface.normal[surface.neighbours])
         self._build_per_point_tables(surface, shared)
+        if USE_KERNEL:
+            registration_kernel.warm_up()  # numba's start-up (~0.3 s) and its cached code, here, not in a scan
         # the nearest surface point of a scan point: a precomputed table (no k-d tree query per point
         # and step) reaching as far as the widest correspondence gate
         reach = max(config.refine_initial_gate_m, config.inlier_gate_m)
@@ -351,6 +362,7 @@ class ScanToMapRegistration:
         table[_MAP_VARIANCE, :count], table[_MAP_VARIANCE, count] = self._map_variance, 1.0
         table[_NORMAL_STDDEV, :count] = normal_stddev
         self._table = table
+        self._table_by_point = np.ascontiguousarray(table.T)  # the compiled linearization's layout
         self._is_line = np.append(surface.is_line, False)
         # the map error's reach into each surface point, summed per error group: with shared
         # errors each group's 2D shift reaches the surface point through its normal, with
@@ -374,6 +386,7 @@ class ScanToMapRegistration:
         self._meat_extra_weights = pad(weights[:, 1:])
         self._meat_size = self._num_groups if shared else count
         self._meat_columns = columns
+        self._meat_buffer = self._meat_touched = None  # the compiled meat's sums, made at first use
 
     def register(self, points_laser: np.ndarray, map_T_laser_guess, guess_cov=None) -> RegistrationResult:
         """Register one scan (N, 2) in the laser frame, starting from map_T_laser_guess (3,)."""
@@ -471,7 +484,8 @@ class ScanToMapRegistration:
             final = not early and last_step < self._residual_gate_m
             every = config.refine_early_stride if early and points >= 3 * config.min_points else 1
             if every > 1:
-                fit = self._linearize(laser[:, ::every], range_scale[::every], (x, y, yaw), gate, final)
+                fit = self._linearize(np.ascontiguousarray(laser[:, ::every]), np.ascontiguousarray(range_scale[::every]),
+                                      (x, y, yaw), gate, final)
             elif fit is not None and fit.gate == gate and len(fit.residual) == points \
                     and last_step < config.refine_relinearize_m:
                 fit = self._reweight(fit, step, final)  # a short step: same correspondences, re-gated
@@ -516,6 +530,8 @@ class ScanToMapRegistration:
     def _linearize(self, laser, range_scale, map_T_laser, gate, residual_gate) -> _Linearization:
         """The point-to-line problem at map_T_laser: one nearest-surface lookup, all vectorized.
         ``laser``: (2, n) points in the laser frame; ``range_scale``: (n,) range variance / range^2."""
+        if USE_KERNEL:
+            return self._linearize_compiled(laser, range_scale, map_T_laser, gate, residual_gate)
         config = self.config
         x, y, yaw = map_T_laser
         c, s = math.cos(yaw), math.sin(yaw)
@@ -551,6 +567,30 @@ class ScanToMapRegistration:
         fit.gate = gate
         return fit
 
+    def _linearize_compiled(self, laser, range_scale, map_T_laser, gate, residual_gate) -> _Linearization:
+        """``_linearize`` as one compiled pass over the points (registration_kernel)."""
+        x, y, yaw = map_T_laser
+        count = laser.shape[1]
+        rows = np.empty((_TABLE_ROWS, count))
+        residual, range_variance, sigma2 = np.empty(count), np.empty(count), np.empty(count)
+        matched, is_line, steep = np.empty(count, bool), np.empty(count, bool), np.empty(count, bool)
+        lookup = self._lookup
+        if lookup is not None:
+            index = np.empty(count, dtype=np.intp)
+            table, width, (origin_x, origin_y), inverse_cell = (lookup.table, lookup.width,
+                                                                lookup._origin_cells[:, 0], lookup.inverse_cell)
+        else:
+            c, s = math.cos(yaw), math.sin(yaw)
+            index = self._nearest(np.array([[c, -s], [s, c]]) @ laser + np.array([[x], [y]]), gate).astype(np.intp)
+            table, width, origin_x, origin_y, inverse_cell = _NO_LOOKUP, 0, 0.0, 0.0, 0.0
+        registration_kernel.linearize(
+            laser, range_scale, float(x), float(y), float(yaw), float(gate), table, width, float(origin_x),
+            float(origin_y), inverse_cell, index, self._table_by_point, self._is_line, self._min_incidence_variance,
+            float(self.config.yaw_lever_m), rows, residual, range_variance, sigma2, matched, is_line, steep)
+        fit = self._weigh(rows, residual, range_variance, sigma2, matched, is_line, steep, index, residual_gate)
+        fit.gate = gate
+        return fit
+
     def _reweight(self, fit: _Linearization, step: np.ndarray, residual_gate: bool) -> _Linearization | None:
         """The next Gauss-Newton step after a short one: the last lookup's correspondences, Jacobian
         and variances, the residuals moved by the step, the gates applied again. None when the same
@@ -576,6 +616,21 @@ class ScanToMapRegistration:
                residual_gate) -> _Linearization:
         """Gates, weights, information and the directions it constrains, for residuals against the
         gathered map rows."""
+        if USE_KERNEL:
+            count = len(residual)
+            inlier, use, weighted = np.empty(count, bool), np.empty(count, bool), np.empty((3, count))
+            information, fake, gradient = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+            eigenvalues, eigenvectors, constrained, inverse = np.empty(3), np.empty((3, 3)), np.empty(3, bool), \
+                np.empty((3, 3))
+            count = registration_kernel.weigh(
+                rows, residual, sigma2, matched, is_line, steep, bool(residual_gate), self._residual_gate2,
+                self._direction_limits, inlier, use, weighted, information, fake, gradient, eigenvalues, eigenvectors,
+                constrained, inverse)
+            fit = _Linearization(use, inlier, residual, rows[_NX:_J_YAW + 1], weighted, gradient, range_variance,
+                                 index, rows[_NX:_NY + 1], information, eigenvalues, eigenvectors, constrained, count,
+                                 inverse)
+            fit.matched, fit.is_line, fit.sigma2, fit.steep, fit.rows = matched, is_line, sigma2, steep, rows
+            return fit
         if residual_gate:
             fits = residual * residual <= self._residual_gate2 * sigma2
             inlier = matched & (fits | ~is_line)
@@ -591,15 +646,22 @@ class ScanToMapRegistration:
         both = rows[_NX:_T_YAW + 1]
         weighted_both = both * weight
         product = weighted_both @ both.T
-        jacobian, weighted = rows[_NX:_J_YAW + 1], weighted_both[:3]
         information, fake = product[:3, :3], product[3:, 3:]
+        weighted = weighted_both[:3]
+        return self._linearization(rows, residual, range_variance, sigma2, matched, is_line, steep, index,
+                                   use, inlier, weighted, weighted @ residual, information, fake)
+
+    def _linearization(self, rows, residual, range_variance, sigma2, matched, is_line, steep, index, use, inlier,
+                       weighted, gradient, information, fake) -> _Linearization:
+        """The linearization of weighed points: the directions its information constrains, and its
+        inverse on them."""
         eigenvalues, eigenvectors, constrained, count = self._constrained_directions(information, fake)
         if count == 3:
             inverse = (eigenvectors / eigenvalues) @ eigenvectors.T
         else:  # pseudo-inverse on the constrained part
             basis = eigenvectors[:, constrained]
             inverse = (basis / eigenvalues[constrained]) @ basis.T
-        fit = _Linearization(use, inlier, residual, jacobian, weighted, weighted @ residual, range_variance, index,
+        fit = _Linearization(use, inlier, residual, rows[_NX:_J_YAW + 1], weighted, gradient, range_variance, index,
                              rows[_NX:_NY + 1], information, eigenvalues, eigenvectors, constrained, count, inverse)
         fit.matched, fit.is_line, fit.sigma2, fit.steep, fit.rows = matched, is_line, sigma2, steep, rows
         return fit
@@ -660,9 +722,20 @@ class ScanToMapRegistration:
         """
         config = self.config
         weighted = fit.weighted_jacobian
-        meat = (weighted * fit.range_variance) @ weighted.T
-        if config.map_surface_stddev > 0:
-            meat += config.map_surface_stddev ** 2 * self._map_error_meat(fit)
+        if USE_KERNEL:
+            meat, map_meat = np.empty((3, 3)), np.empty((3, 3))
+            if self._meat_buffer is None:
+                self._meat_buffer = np.zeros(self._meat_size * self._meat_columns)
+                self._meat_touched = np.zeros(self._meat_size * self._meat_parts, dtype=bool)
+            registration_kernel.covariance_meat(
+                weighted, fit.range_variance, fit.normal, fit.map_index, config.map_surface_stddev > 0,
+                self._meat_parts, self._meat_keys, self._meat_weight, self._meat_extra, self._meat_extra_keys,
+                self._meat_extra_weights, self._meat_buffer, self._meat_touched, meat, map_meat)
+            meat += config.map_surface_stddev ** 2 * map_meat
+        else:
+            meat = (weighted * fit.range_variance) @ weighted.T
+            if config.map_surface_stddev > 0:
+                meat += config.map_surface_stddev ** 2 * self._map_error_meat(fit)
         pose = fit.map_T_laser
         if fit.num_constrained == 3:
             # on every direction: covariance H^-1 M H^-1, information its inverse (yaw back from arc
