@@ -44,6 +44,24 @@ def directions(cos_angles, sin_angles, offsets, yaw_rate, jitter_draws, jitter, 
         out[i, 2] = rotation[2, 0] * c + rotation[2, 1] * s
 
 
+@_jit
+def ideal_scan(true, noise, noise_stddev, noise_mean, resolution, range_min, range_max, out):
+    """The ideal laser's scan (``out``, float32, REP 117) from the true distances (-1: no hit) and
+    one standard normal draw per beam: Gaussian noise, quantized to ``resolution`` if it is > 0,
+    ``lidar.Lidar.scan``'s numpy arithmetic step for step (the same floats)."""
+    for i in range(len(true)):
+        if resolution > 0:
+            value = np.rint(noise[i] * (noise_stddev / resolution) + (true[i] + noise_mean) * (1.0 / resolution))
+            value *= resolution
+        else:
+            value = noise[i] * noise_stddev + (true[i] + noise_mean)
+        if true[i] < 0.0 or value > range_max:
+            value = np.inf
+        elif value < range_min:
+            value = -np.inf
+        out[i] = value
+
+
 # the order of ``scan``'s settings vector (``settings`` builds it once per laser)
 SETTINGS = ("noise_stddev", "noise_mean", "range_noise_per_m", "incidence_noise", "fade_cos", "detection_range",
             "softness", "reference_reflectivity", "short_share", "mixed_share", "mixed_edge", "resolution",

@@ -54,6 +54,10 @@ class Lidar:
         self._noise_row = NOISE_BLOCK
         self._mask = np.zeros(spec.samples, dtype=bool)
         self._beyond = np.zeros(spec.samples, dtype=bool)
+        self._ideal_settings = tuple(float(value) for value in (spec.noise_stddev, spec.noise_mean,
+                                                                spec.range_resolution, spec.range_min, spec.range_max))
+        if USE_KERNEL and not self.scheduled:  # numba's start-up here, not in the first scan
+            laser_kernel.ideal_scan(np.zeros(1), np.zeros(1), *self._ideal_settings, np.empty(1, dtype=np.float32))
 
     def _next_noise(self) -> np.ndarray:
         """Standard normal draws for one scan, drawn NOISE_BLOCK scans at a time (30% cheaper)."""
@@ -79,6 +83,10 @@ class Lidar:
         """
         spec, ranges, mask = self.spec, self._ranges, self._mask
         true = self.true_ranges(data, world_T_laser)
+        if USE_KERNEL:  # one compiled pass, the same floats as below
+            scan = np.empty(spec.samples, dtype=np.float32)
+            laser_kernel.ideal_scan(true, self._next_noise(), *self._ideal_settings, scan)
+            return scan
         np.copyto(ranges, self._next_noise())
         if spec.range_resolution > 0:  # quantize: round((true + noise) / res) * res
             ranges *= spec.noise_stddev / spec.range_resolution

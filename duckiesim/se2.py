@@ -6,11 +6,18 @@ frame a; ``compose(a_T_b, b_T_c) == a_T_c``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+
+_TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(angle):
     """Wrap an angle (scalar or array) to [-pi, pi)."""
+    if isinstance(angle, float):  # (np.float64 too) Python's float modulo is numpy's, without an array
+        return (float(angle) + math.pi) % _TWO_PI - math.pi
     wrapped = (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 

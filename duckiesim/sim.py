@@ -145,15 +145,18 @@ class Simulation:
 
     def _step(self, count: int) -> None:
         """``count`` physics steps, the wheel targets ramping one step at a time while they change."""
-        ctrl, ramped = self.data.ctrl, self._ramped
-        remaining = count
-        if np.any(ramped != self._target):
+        ctrl, remaining = self.data.ctrl, count
+        (left, right), (left_target, right_target) = self._ramped.tolist(), self._target.tolist()
+        if left != left_target or right != right_target:  # (floats, not arrays: this runs every step of a ramp)
             max_change = self.wheel_acceleration * self.timestep
-            while remaining and np.any(ramped != self._target):
-                ramped += np.clip(self._target - ramped, -max_change, max_change)
-                ctrl[:] = ramped + self._servo_integral
+            left_integral, right_integral = self._servo_integral.tolist()
+            while remaining and (left != left_target or right != right_target):
+                left += min(max(left_target - left, -max_change), max_change)
+                right += min(max(right_target - right, -max_change), max_change)
+                ctrl[0], ctrl[1] = left + left_integral, right + right_integral
                 mujoco.mj_step(self.model, self.data)
                 remaining -= 1
+            self._ramped[:] = left, right
         if remaining:
             mujoco.mj_step(self.model, self.data, remaining)  # at the target: no ramp to apply
 

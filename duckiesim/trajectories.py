@@ -166,6 +166,9 @@ class PurePursuit:
         self.finished = False
         self._index = 0
         self._window = max(4, int(2.0 * route.lookahead / 0.05))
+        # path indices from any point on, a window long (around the loop's end for a loop)
+        self._indices = np.arange(len(self.path) + self._window) % len(self.path) if route.loop else \
+            np.arange(len(self.path) + self._window)
 
     def pose_at(self, index: int) -> np.ndarray:
         """The path's point ``index`` with the heading of the path there."""
@@ -192,33 +195,53 @@ class PurePursuit:
         if self.finished:
             return 0.0, 0.0
         route, path = self.route, self.path
-        position = map_T_base[:2]
+        x, y, yaw = (float(value) for value in map_T_base[:3])
+        position = np.array([x, y])
         # Search the closest point only a little ahead of the last one: paths cross themselves.
-        ahead = (self._index + np.arange(self._window)) % len(path) if route.loop else \
-            np.arange(self._index, min(len(path), self._index + self._window))
-        self._index = int(ahead[np.argmin(np.linalg.norm(path[ahead] - position, axis=1))])
+        ahead = self._indices[self._index:self._index + self._window]
+        if not route.loop:
+            ahead = ahead[ahead < len(path)]
+        self._index = int(ahead[np.argmin(_squared_distances(path[ahead], position))])
         if not route.loop and self._index >= len(path) - 1 - END_POINTS and \
-                np.linalg.norm(path[-1] - position) < END_TOLERANCE_M:
+                math.hypot(path[-1, 0] - x, path[-1, 1] - y) < END_TOLERANCE_M:
             self.finished = True
             return 0.0, 0.0
-        target_index = self._index
-        for _ in range(len(path)):
-            if np.linalg.norm(path[target_index] - position) >= route.lookahead:
-                break
-            if not route.loop and target_index == len(path) - 1:
-                break
-            target_index = (target_index + 1) % len(path)
-        target_base = se2.transform_points(se2.inverse(map_T_base), path[target_index][None])[0]
-        distance = float(np.hypot(*target_base))
-        alpha = math.atan2(target_base[1], target_base[0])
+        target_index = self._lookahead_point(position)
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = float(path[target_index, 0]) - x, float(path[target_index, 1]) - y
+        ahead_m, left_m = c * dx + s * dy, c * dy - s * dx  # the target in the base frame
+        distance = math.hypot(ahead_m, left_m)
+        alpha = math.atan2(left_m, ahead_m)
         if abs(alpha) > math.pi / 2:
             return 0.0, math.copysign(route.max_turn_rate, alpha)
         curvature = 2.0 * math.sin(alpha) / max(distance, 1e-6)
         v = route.speed * max(0.2, math.cos(alpha))
         if not route.loop and target_index == len(path) - 1:
             v = min(v, max(0.05, distance))
-        w = float(np.clip(v * curvature, -route.max_turn_rate, route.max_turn_rate))
+        w = min(max(v * curvature, -route.max_turn_rate), route.max_turn_rate)
         return v, w
+
+    def _lookahead_point(self, position: np.ndarray) -> int:
+        """The first path point from the closest one on that is at least the lookahead away (the
+        path's end if none is, or the closest one again after a whole lap), a window at a time."""
+        path, loop, lookahead2 = self.path, self.route.loop, self.route.lookahead ** 2
+        start, searched = self._index, 0
+        while searched < len(path):
+            ahead = self._indices[start:start + min(self._window, len(path) - searched)]
+            if not loop:
+                ahead = ahead[ahead < len(path)]
+            far = np.flatnonzero(_squared_distances(path[ahead], position) >= lookahead2)
+            if len(far):
+                return int(ahead[far[0]])
+            if not loop and ahead[-1] == len(path) - 1:
+                return len(path) - 1
+            start, searched = (int(ahead[-1]) + 1) % len(path), searched + len(ahead)
+        return self._index
+
+
+def _squared_distances(points: np.ndarray, position: np.ndarray) -> np.ndarray:
+    gap = points - position
+    return np.einsum("ij,ij->i", gap, gap)
 
 
 class TimedDriver:
