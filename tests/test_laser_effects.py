@@ -300,3 +300,29 @@ def test_the_compiled_scan_is_the_numpy_one(mybot, monkeypatch, effects):
     np.testing.assert_array_equal(np.isfinite(one), np.isfinite(other))
     np.testing.assert_array_equal(one[~np.isfinite(one)], other[~np.isfinite(other)])
     np.testing.assert_allclose(one[np.isfinite(one)], other[np.isfinite(other)], atol=1e-6)
+
+
+@pytest.mark.parametrize("resolution", [0.0, 0.01])
+def test_the_compiled_ideal_scan_is_the_numpy_one(mybot, monkeypatch, resolution):
+    """The ideal laser's compiled pass (noise, quantization, no return, too near) gives the numpy
+    path's scans float for float, in the default world with the robot driving and turning."""
+    import dataclasses
+
+    from duckiesim import laser_kernel, lidar
+
+    if not laser_kernel.AVAILABLE:
+        pytest.skip("numba is not installed: the numpy path is the only one")
+    # limits some beams fall outside of on either side (the nearest wall is 2.9 m from the spawn)
+    laser = dataclasses.replace(mybot.laser, range_resolution=resolution, range_min=3.2, range_max=5.0)
+    robot = dataclasses.replace(mybot, laser=laser)
+    scans = {}
+    for compiled in (True, False):
+        monkeypatch.setattr(lidar, "USE_KERNEL", compiled)
+        simulation = Simulation(build_world(robot, "default"), robot, np.random.default_rng(4))
+        simulation.set_cmd_vel(0.5, 0.8)
+        scans[compiled] = np.array([simulation.advance_to_next_scan().ranges for _ in range(40)])
+    np.testing.assert_array_equal(scans[True], scans[False])
+    assert np.isposinf(scans[True]).any() and np.isneginf(scans[True]).any()
+    if resolution:
+        finite = scans[True][np.isfinite(scans[True])]
+        np.testing.assert_allclose(finite / resolution, np.rint(finite / resolution), atol=1e-4)
