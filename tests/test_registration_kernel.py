@@ -98,3 +98,30 @@ def test_the_meat_buffer_is_left_clean(monkeypatch):
     second = registration_object.register(points, truth, uniform_cov(0.02, 0.01))
     np.testing.assert_array_equal(first.covariance, second.covariance)
     assert not registration_object._meat_buffer.any() and not registration_object._meat_touched.any()
+
+
+def test_compiled_short_steps_regate_as_numpy_does(monkeypatch):
+    """With refine_relinearize_m on, a short step re-gates the same correspondences instead of
+    looking them up again, and stops at once when the same points pass: the compiled refinement
+    takes both turns as the numpy one does (which is watched taking them)."""
+    room = room_world()
+    rng = np.random.default_rng(11)
+    config = RegistrationConfig(map_resolution_m=0.02, map_surface_stddev_m=0.01, range_noise_stddev_m=RANGE_NOISE_M,
+                                refine_relinearize_m=0.01, **SYNTHETIC_MAP)
+    registration_object = get_registration(config, sample_map(room, 0.01, 0.02 / np.sqrt(12), rng))
+    turns = {"regated": 0, "solved": 0}
+    original = type(registration_object)._reweight
+
+    def watched(self, fit, step, residual_gate):
+        new = original(self, fit, step, residual_gate)
+        turns["solved" if new is None else "regated"] += 1
+        return new
+
+    monkeypatch.setattr(type(registration_object), "_reweight", watched)
+    for truth in free_poses(room, rng, 12):
+        guess = perturb(truth, rng, 0.004, np.deg2rad(0.2))  # tracking: the first step is short
+        reference, compiled = _both(monkeypatch, registration_object, scan_points(ray_cast(room, truth, rng)), guess,
+                                    uniform_cov(0.004, np.deg2rad(0.2)))
+        assert reference.success, reference.reason
+        _assert_same(reference, compiled)
+    assert turns["regated"] > 0 and turns["solved"] > 0, turns

@@ -271,7 +271,6 @@ def get_registration(config: RegistrationConfig, map_points_xy: np.ndarray) -> S
 # yaw column of their Jacobian, so that rows 0-5 are the two Jacobians (J and the tangent's)
 _NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_STDDEV = range(11)
 _TABLE_ROWS = 11
-_NO_LOOKUP = np.zeros(0, dtype=np.int32)  # the compiled linearization's "no table: the indices are given"
 
 
 class ScanToMapRegistration:
@@ -306,10 +305,6 @@ class ScanToMapRegistration:
         self._residual_gate_m = config.inlier_residual_sigmas * config.range_noise_stddev_m
         self._max_rms_m = max(config.max_rms_residual_m, RMS_LIMIT_SIGMAS * config.range_noise_stddev_m)
         self._min_incidence_variance = self._sigma_range2 * config.min_incidence_cos ** 2
-        # _constrained_directions' thresholds, for the compiled weighing: the smallest information,
-        # the least share of the largest, the least ratio to the information noisy normals fake
-        self._direction_limits = np.array([1.0 / config.max_constrained_stddev_m ** 2,
-                                           config.min_relative_information, config.min_information_over_normal_noise])
         self._map_groups = _error_groups(map_points, config.map_error_correlation_m)
         self._num_groups = int(self._map_groups.max()) + 1
         # an independent sample error moves the sample along its own normal, so it reaches the
@@ -317,8 +312,6 @@ class ScanToMapRegistration:
         self._signed_leverage = surface.leverage * np.einsum(
             "md,mkd->mk", surface.normal, surface.normal[surface.neighbours])
         self._build_per_point_tables(surface, shared)
-        if USE_KERNEL:
-            registration_kernel.warm_up()  # numba's start-up (~0.3 s) and its cached code, here, not in a scan
         # the nearest surface point of a scan point: a precomputed table (no k-d tree query per point
         # and step) reaching as far as the widest correspondence gate
         reach = max(config.refine_initial_gate_m, config.inlier_gate_m)
@@ -338,6 +331,17 @@ class ScanToMapRegistration:
             convergence_criterion=config.kiss_convergence_criterion,
             max_num_threads=1,
         )
+        if self._lookup is not None:  # what the compiled refinement (registration_kernel.refine) is given
+            self._lookup_origin = tuple(float(value) for value in self._lookup._origin_cells[:, 0])
+            self._refine_settings = np.array([float(value) for value in (
+                config.inlier_gate_m, config.refine_max_iterations, self._residual_gate_m, config.refine_early_stride,
+                config.min_points, config.refine_relinearize_m, config.refine_convergence_sigmas,
+                config.refine_convergence_m, config.yaw_lever_m, self._residual_gate2, self._min_incidence_variance,
+                1.0 / config.max_constrained_stddev_m ** 2, config.min_relative_information,
+                config.min_information_over_normal_noise)])
+            assert len(self._refine_settings) == len(registration_kernel.SETTINGS)
+        if USE_KERNEL:
+            registration_kernel.warm_up()  # numba's start-up (~0.3 s) and its cached code, here, not in a scan
         lever = config.yaw_lever_m
         self._to_radians = np.outer([1.0, 1.0, 1.0 / lever], [1.0, 1.0, 1.0 / lever])  # yaw arc length -> rad
 
@@ -469,6 +473,8 @@ class ScanToMapRegistration:
         """Point-to-line Gauss-Newton from map_T_laser; the gate (m) halves each step down to the
         inlier gate; expected_error (m) is how far points may be off at the start. Returns the
         last step's linearization, which judging and covariance use."""
+        if USE_KERNEL and self._lookup is not None:
+            return self._refine_compiled(laser, range_scale, map_T_laser, gate, expected_error)
         config = self.config
         lever = config.yaw_lever_m
         x, y, yaw = _floats(map_T_laser)
@@ -520,6 +526,24 @@ class ScanToMapRegistration:
         fit.iterations = iteration
         return fit
 
+    def _refine_compiled(self, laser, range_scale, map_T_laser, gate, expected_error) -> _Linearization:
+        """``_refine`` as one compiled call (registration_kernel.refine), for a map with a lookup table."""
+        kernel, lookup, count = registration_kernel, self._lookup, laser.shape[1]
+        floats, flags = np.empty((kernel.FLOAT_ROWS, count)), np.empty((kernel.FLAG_ROWS, count), dtype=bool)
+        index, small, vectors, out = np.empty(count, dtype=np.intp), np.empty((4, 3, 3)), np.empty((3, 3)), np.empty(5)
+        kernel.refine(laser, range_scale, np.asarray(map_T_laser, dtype=float), float(gate), float(expected_error),
+                      self._refine_settings, lookup.table, lookup.width, self._lookup_origin[0], self._lookup_origin[1],
+                      lookup.inverse_cell, self._table_by_point, self._is_line, index, floats, flags, small, vectors,
+                      out)
+        fit = _Linearization(flags[kernel.USE], flags[kernel.INLIER], floats[kernel.RESIDUAL], floats[_NX:_J_YAW + 1],
+                             floats[kernel.WEIGHTED], vectors[0], floats[kernel.RANGE_VARIANCE], index,
+                             floats[_NX:_NY + 1], small[0], vectors[1], small[2], vectors[2] > 0.0, int(out[4]),
+                             small[3])
+        fit.matched, fit.is_line, fit.steep = flags[kernel.MATCHED], flags[kernel.IS_LINE], flags[kernel.STEEP]
+        fit.sigma2, fit.rows = floats[kernel.SIGMA2], floats[kernel.ROWS]
+        fit.map_T_laser, fit.iterations = out[:3].copy(), int(out[3])
+        return fit
+
     def _nearest(self, points_map: np.ndarray, gate: float) -> np.ndarray:
         """Index of each point's (2, n) nearest map surface point (the sentinel where none is near)."""
         if self._lookup is not None:
@@ -530,8 +554,6 @@ class ScanToMapRegistration:
     def _linearize(self, laser, range_scale, map_T_laser, gate, residual_gate) -> _Linearization:
         """The point-to-line problem at map_T_laser: one nearest-surface lookup, all vectorized.
         ``laser``: (2, n) points in the laser frame; ``range_scale``: (n,) range variance / range^2."""
-        if USE_KERNEL:
-            return self._linearize_compiled(laser, range_scale, map_T_laser, gate, residual_gate)
         config = self.config
         x, y, yaw = map_T_laser
         c, s = math.cos(yaw), math.sin(yaw)
@@ -567,30 +589,6 @@ class ScanToMapRegistration:
         fit.gate = gate
         return fit
 
-    def _linearize_compiled(self, laser, range_scale, map_T_laser, gate, residual_gate) -> _Linearization:
-        """``_linearize`` as one compiled pass over the points (registration_kernel)."""
-        x, y, yaw = map_T_laser
-        count = laser.shape[1]
-        rows = np.empty((_TABLE_ROWS, count))
-        residual, range_variance, sigma2 = np.empty(count), np.empty(count), np.empty(count)
-        matched, is_line, steep = np.empty(count, bool), np.empty(count, bool), np.empty(count, bool)
-        lookup = self._lookup
-        if lookup is not None:
-            index = np.empty(count, dtype=np.intp)
-            table, width, (origin_x, origin_y), inverse_cell = (lookup.table, lookup.width,
-                                                                lookup._origin_cells[:, 0], lookup.inverse_cell)
-        else:
-            c, s = math.cos(yaw), math.sin(yaw)
-            index = self._nearest(np.array([[c, -s], [s, c]]) @ laser + np.array([[x], [y]]), gate).astype(np.intp)
-            table, width, origin_x, origin_y, inverse_cell = _NO_LOOKUP, 0, 0.0, 0.0, 0.0
-        registration_kernel.linearize(
-            laser, range_scale, float(x), float(y), float(yaw), float(gate), table, width, float(origin_x),
-            float(origin_y), inverse_cell, index, self._table_by_point, self._is_line, self._min_incidence_variance,
-            float(self.config.yaw_lever_m), rows, residual, range_variance, sigma2, matched, is_line, steep)
-        fit = self._weigh(rows, residual, range_variance, sigma2, matched, is_line, steep, index, residual_gate)
-        fit.gate = gate
-        return fit
-
     def _reweight(self, fit: _Linearization, step: np.ndarray, residual_gate: bool) -> _Linearization | None:
         """The next Gauss-Newton step after a short one: the last lookup's correspondences, Jacobian
         and variances, the residuals moved by the step, the gates applied again. None when the same
@@ -616,21 +614,6 @@ class ScanToMapRegistration:
                residual_gate) -> _Linearization:
         """Gates, weights, information and the directions it constrains, for residuals against the
         gathered map rows."""
-        if USE_KERNEL:
-            count = len(residual)
-            inlier, use, weighted = np.empty(count, bool), np.empty(count, bool), np.empty((3, count))
-            information, fake, gradient = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
-            eigenvalues, eigenvectors, constrained, inverse = np.empty(3), np.empty((3, 3)), np.empty(3, bool), \
-                np.empty((3, 3))
-            count = registration_kernel.weigh(
-                rows, residual, sigma2, matched, is_line, steep, bool(residual_gate), self._residual_gate2,
-                self._direction_limits, inlier, use, weighted, information, fake, gradient, eigenvalues, eigenvectors,
-                constrained, inverse)
-            fit = _Linearization(use, inlier, residual, rows[_NX:_J_YAW + 1], weighted, gradient, range_variance,
-                                 index, rows[_NX:_NY + 1], information, eigenvalues, eigenvectors, constrained, count,
-                                 inverse)
-            fit.matched, fit.is_line, fit.sigma2, fit.steep, fit.rows = matched, is_line, sigma2, steep, rows
-            return fit
         if residual_gate:
             fits = residual * residual <= self._residual_gate2 * sigma2
             inlier = matched & (fits | ~is_line)
@@ -646,22 +629,15 @@ class ScanToMapRegistration:
         both = rows[_NX:_T_YAW + 1]
         weighted_both = both * weight
         product = weighted_both @ both.T
+        jacobian, weighted = rows[_NX:_J_YAW + 1], weighted_both[:3]
         information, fake = product[:3, :3], product[3:, 3:]
-        weighted = weighted_both[:3]
-        return self._linearization(rows, residual, range_variance, sigma2, matched, is_line, steep, index,
-                                   use, inlier, weighted, weighted @ residual, information, fake)
-
-    def _linearization(self, rows, residual, range_variance, sigma2, matched, is_line, steep, index, use, inlier,
-                       weighted, gradient, information, fake) -> _Linearization:
-        """The linearization of weighed points: the directions its information constrains, and its
-        inverse on them."""
         eigenvalues, eigenvectors, constrained, count = self._constrained_directions(information, fake)
         if count == 3:
             inverse = (eigenvectors / eigenvalues) @ eigenvectors.T
         else:  # pseudo-inverse on the constrained part
             basis = eigenvectors[:, constrained]
             inverse = (basis / eigenvalues[constrained]) @ basis.T
-        fit = _Linearization(use, inlier, residual, rows[_NX:_J_YAW + 1], weighted, gradient, range_variance, index,
+        fit = _Linearization(use, inlier, residual, jacobian, weighted, weighted @ residual, range_variance, index,
                              rows[_NX:_NY + 1], information, eigenvalues, eigenvectors, constrained, count, inverse)
         fit.matched, fit.is_line, fit.sigma2, fit.steep, fit.rows = matched, is_line, sigma2, steep, rows
         return fit

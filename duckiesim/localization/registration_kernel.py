@@ -19,106 +19,221 @@ from duckiesim.laser_kernel import AVAILABLE, _jit
 
 _NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_STDDEV = range(11)
 
-__all__ = ["AVAILABLE", "linearize", "weigh", "covariance_meat", "warm_up"]
+__all__ = ["AVAILABLE", "refine", "covariance_meat", "warm_up", "FLOAT_ROWS", "FLAG_ROWS", "SETTINGS"]
+
+# the per-point work arrays ``refine`` fills: floats (FLOAT_ROWS, n) and flags (FLAG_ROWS, n)
+ROWS = slice(0, 11)  # the gathered table rows (0-2: the Jacobian J, 3-5: the tangent's), yaw rows filled
+RESIDUAL, RANGE_VARIANCE, SIGMA2, MOVED = 11, 12, 13, 14  # MOVED: the residuals a short step moves to
+WEIGHTED = slice(15, 18)  # J / sigma^2 where used, else 0
+FLOAT_ROWS = 18
+MATCHED, IS_LINE, STEEP, INLIER, USE = range(5)
+FLAG_ROWS = 5
+# ``refine``'s settings vector, in this order (``registration`` builds it once per map)
+SETTINGS = ("inlier_gate_m", "refine_max_iterations", "residual_gate_m", "refine_early_stride", "min_points",
+            "refine_relinearize_m", "refine_convergence_sigmas", "refine_convergence_m", "yaw_lever_m",
+            "residual_gate2", "min_incidence_variance", "max_constrained_information_floor",
+            "min_relative_information", "min_information_over_normal_noise")
 
 
 @_jit
-def linearize(laser, range_scale, x, y, yaw, gate, lookup, lookup_width, origin_cell_x, origin_cell_y,
-              inverse_cell, index, table, is_line_table, min_incidence_variance, lever,
-              rows, residual, range_variance, sigma2, matched, is_line, steep):
-    """The point-to-line problem at (x, y, yaw) for the (2, n) ``laser`` points, written into the
-    output arrays (``rows``: (11, n) gathered table rows with the two yaw Jacobian rows filled;
-    ``table``: the per-map-point table a row per point, (M + 1, 11), one cache line's read each).
-    ``lookup`` (flat cells -> surface point, ``surface_lookup``'s table) finds each point's
-    surface point when it is not empty; else ``index`` holds them already (a k-d tree's answer)."""
-    count = laser.shape[1]
+def _linearize(laser, range_scale, every, x, y, yaw, gate, lookup, lookup_width, origin_cell_x, origin_cell_y,
+               inverse_cell, table, is_line_table, min_incidence_variance, lever, index, floats, flags):
+    """The point-to-line problem at (x, y, yaw) for every ``every``-th of the (2, n) ``laser``
+    points, into the first slots of the work arrays; returns how many. ``table``: the
+    per-map-point table a row per point, (M + 1, 11), one cache line's read each; ``lookup`` (flat
+    cells -> surface point) as ``surface_lookup.SurfaceLookup.nearest`` reads it."""
     c, s = math.cos(yaw), math.sin(yaw)
     gate2 = gate * gate
     cells = lookup.size
-    for i in range(count):
+    count = 0
+    for i in range(0, laser.shape[1], every):
+        j = count
+        count += 1
         lx, ly = laser[0, i], laser[1, i]
         ox = c * lx - s * ly  # the point from the laser, map axes
         oy = s * lx + c * ly
         px, py = ox + x, oy + y
-        if cells:  # as SurfaceLookup.nearest: truncated cell coordinates, the flat index clipped
-            flat = int(py * inverse_cell - origin_cell_y) * lookup_width + int(px * inverse_cell - origin_cell_x)
-            flat = min(max(flat, 0), cells - 1)
-            k = lookup[flat]
-            index[i] = k
-        else:
-            k = index[i]
+        # truncated cell coordinates, the flat index clipped
+        flat = int(py * inverse_cell - origin_cell_y) * lookup_width + int(px * inverse_cell - origin_cell_x)
+        k = lookup[min(max(flat, 0), cells - 1)]
+        index[j] = k
         entry = table[k]
-        for r in range(entry.shape[0]):
-            rows[r, i] = entry[r]
+        for r in range(11):
+            floats[r, j] = entry[r]
         nx, ny = entry[_NX], entry[_NY]
         dx, dy = px - entry[_QX], py - entry[_QY]
-        matched[i] = dx * dx + dy * dy <= gate2
-        residual[i] = (nx * px + ny * py) - entry[_OFFSET]
+        flags[MATCHED, j] = dx * dx + dy * dy <= gate2
+        floats[RESIDUAL, j] = (nx * px + ny * py) - entry[_OFFSET]
         along = nx * ox + ny * oy  # range x incidence
         variance = along * along * range_scale[i]
-        range_variance[i] = variance
-        sigma2[i] = variance + entry[_MAP_VARIANCE]
-        is_line[i] = is_line_table[k]
-        steep[i] = variance >= min_incidence_variance
-        rows[_J_YAW, i] = (ny * ox - nx * oy) / lever
-        rows[_T_YAW, i] = -(along * entry[_NORMAL_STDDEV]) / lever
+        floats[RANGE_VARIANCE, j] = variance
+        floats[SIGMA2, j] = variance + entry[_MAP_VARIANCE]
+        flags[IS_LINE, j] = is_line_table[k]
+        flags[STEEP, j] = variance >= min_incidence_variance
+        floats[_J_YAW, j] = (ny * ox - nx * oy) / lever
+        floats[_T_YAW, j] = -(along * entry[_NORMAL_STDDEV]) / lever
+    return count
 
 
 @_jit
-def weigh(rows, residual, sigma2, matched, is_line, steep, residual_gate, residual_gate2, limits,
-          inlier, use, weighted, information, fake, gradient, eigenvalues, eigenvectors, constrained, inverse):
-    """Gates and weights of the linearized points (``inlier``, ``use``, ``weighted`` = J / sigma^2
-    where used), the information J^T W J, the information tilting each normal by its own noise
-    would fake (``fake``, from the tangent rows), the gradient J^T W r, and the directions the
-    information constrains as ``registration._constrained_directions`` judges them (``limits``:
-    the smallest information, the least share of the largest, the least ratio to the fake one)
-    with its inverse on them. Returns how many directions are constrained."""
-    for a in range(3):
-        gradient[a] = 0.0
-        for b in range(3):
-            information[a, b] = 0.0
-            fake[a, b] = 0.0
-    for i in range(residual.shape[0]):
+def _weigh(count, floats, flags, residual_row, residual_gate, residual_gate2, limits, small, vectors):
+    """Gates and weights of the first ``count`` linearized points (their residuals in row
+    ``residual_row``): INLIER, USE and WEIGHTED; then in ``small`` the information J^T W J (0),
+    the information tilting each normal by its own noise would fake (1, from the tangent rows),
+    the eigenvectors (2) and the inverse on the constrained directions (3); in ``vectors`` the
+    gradient J^T W r (0), the eigenvalues (1) and which directions are constrained (2, 1 or 0) as
+    ``registration._constrained_directions`` judges them (``limits``: the smallest information,
+    the least share of the largest, the least ratio to the fake one). Returns how many are."""
+    i00 = i01 = i02 = i11 = i12 = i22 = 0.0
+    f00 = f01 = f02 = f11 = f12 = f22 = 0.0
+    g0 = g1 = g2 = 0.0
+    for i in range(count):
+        residual = floats[residual_row, i]
         if residual_gate:
-            fits = residual[i] * residual[i] <= residual_gate2 * sigma2[i]
-            inside = matched[i] and (fits or not is_line[i])
+            fits = residual * residual <= residual_gate2 * floats[SIGMA2, i]
+            inside = flags[MATCHED, i] and (fits or not flags[IS_LINE, i])
         else:
-            inside = matched[i]
-        used = inside and is_line[i] and steep[i]
-        inlier[i] = inside
-        use[i] = used
+            inside = flags[MATCHED, i]
+        used = inside and flags[IS_LINE, i] and flags[STEEP, i]
+        flags[INLIER, i] = inside
+        flags[USE, i] = used
         if not used:
-            weighted[0, i] = weighted[1, i] = weighted[2, i] = 0.0
+            floats[15, i] = floats[16, i] = floats[17, i] = 0.0
             continue
-        weight = 1.0 / sigma2[i]
-        for a in range(3):
-            wa = rows[a, i] * weight
-            weighted[a, i] = wa
-            gradient[a] += wa * residual[i]
-            ta = rows[3 + a, i] * weight
-            for b in range(3):
-                information[a, b] += wa * rows[b, i]
-                fake[a, b] += ta * rows[3 + b, i]
-    values, vectors = np.linalg.eigh(information)
+        weight = 1.0 / floats[SIGMA2, i]
+        j0, j1, j2, t0, t1, t2 = floats[0, i], floats[1, i], floats[2, i], floats[3, i], floats[4, i], floats[5, i]
+        w0, w1, w2 = j0 * weight, j1 * weight, j2 * weight
+        floats[15, i], floats[16, i], floats[17, i] = w0, w1, w2
+        g0 += w0 * residual
+        g1 += w1 * residual
+        g2 += w2 * residual
+        i00 += w0 * j0
+        i01 += w0 * j1
+        i02 += w0 * j2
+        i11 += w1 * j1
+        i12 += w1 * j2
+        i22 += w2 * j2
+        u0, u1, u2 = t0 * weight, t1 * weight, t2 * weight
+        f00 += u0 * t0
+        f01 += u0 * t1
+        f02 += u0 * t2
+        f11 += u1 * t1
+        f12 += u1 * t2
+        f22 += u2 * t2
+    information, fake = small[0], small[1]
+    information[0, 0], information[0, 1], information[0, 2] = i00, i01, i02
+    information[1, 0], information[1, 1], information[1, 2] = i01, i11, i12
+    information[2, 0], information[2, 1], information[2, 2] = i02, i12, i22
+    fake[0, 0], fake[0, 1], fake[0, 2] = f00, f01, f02
+    fake[1, 0], fake[1, 1], fake[1, 2] = f01, f11, f12
+    fake[2, 0], fake[2, 1], fake[2, 2] = f02, f12, f22
+    vectors[0, 0], vectors[0, 1], vectors[0, 2] = g0, g1, g2
+    values, eigenvectors = np.linalg.eigh(information)
     floor = max(limits[0], limits[1] * max(values[2], 0.0))
-    count = 0
+    constrained = 0
     for d in range(3):
-        eigenvalues[d] = values[d]
+        vectors[1, d] = values[d]
         faked = 0.0
         for a in range(3):
-            eigenvectors[a, d] = vectors[a, d]
+            small[2, a, d] = eigenvectors[a, d]
             for b in range(3):
-                faked += vectors[a, d] * fake[a, b] * vectors[b, d]
-        constrained[d] = values[d] > floor and values[d] > limits[2] * faked
-        count += constrained[d]
+                faked += eigenvectors[a, d] * fake[a, b] * eigenvectors[b, d]
+        on = values[d] > floor and values[d] > limits[2] * faked
+        vectors[2, d] = 1.0 if on else 0.0
+        constrained += on
     for a in range(3):
         for b in range(3):
             total = 0.0
             for d in range(3):
-                if constrained[d]:
-                    total += vectors[a, d] * vectors[b, d] / values[d]
-            inverse[a, b] = total
-    return count
+                if vectors[2, d] > 0.0:
+                    total += eigenvectors[a, d] * eigenvectors[b, d] / values[d]
+            small[3, a, b] = total
+    return constrained
+
+
+@_jit
+def refine(laser, range_scale, pose, gate, expected_error, settings, lookup, lookup_width, origin_cell_x,
+           origin_cell_y, inverse_cell, table, is_line_table, index, floats, flags, small, vectors, out):
+    """``registration.ScanToMapRegistration._refine`` for a map with a lookup table, step for step:
+    point-to-line Gauss-Newton from ``pose`` (the gate halving down to the inlier gate, every few
+    beams while it is wide, a short step's correspondences re-gated rather than looked up again,
+    stopped once a step is small against the estimate's own uncertainty). The last linearization
+    is left in the work arrays (its residuals at the final pose), ``small`` and ``vectors`` (see
+    ``_weigh``); ``out``: the final (x, y, yaw), the iterations and the constrained directions."""
+    inlier_gate, max_iterations, residual_gate_m = settings[0], int(settings[1]), settings[2]
+    stride, min_points, relinearize_m = int(settings[3]), int(settings[4]), settings[5]
+    convergence_sigmas, convergence_m, lever = settings[6], settings[7], settings[8]
+    residual_gate2, min_incidence_variance = settings[9], settings[10]
+    limits = settings[11:14]
+    x, y, yaw = pose[0], pose[1], pose[2]
+    points = laser.shape[1]
+    last_step = expected_error
+    fitted = 0  # points in the last linearization (0: none yet)
+    fit_gate = 0.0
+    constrained = 0
+    every = 1
+    final = False
+    s0 = s1 = s2 = 0.0
+    iteration = 0
+    solved = False  # a short step's re-gating kept the same points: the last step solved it
+    for iteration in range(1, max_iterations + 1):
+        early = gate > inlier_gate and iteration < max_iterations
+        gate = max(gate, inlier_gate)
+        final = not early and last_step < residual_gate_m
+        every = stride if early and points >= 3 * min_points else 1
+        if every == 1 and fitted == points and fit_gate == gate and last_step < relinearize_m:
+            # a short step: the same correspondences, the residuals moved by it, the gates again
+            same = True
+            for i in range(points):
+                moved = floats[RESIDUAL, i] + (s0 * floats[0, i] + s1 * floats[1, i] + s2 * floats[2, i])
+                floats[MOVED, i] = moved
+                dropped_before = flags[MATCHED, i] and not flags[INLIER, i]
+                if final:
+                    dropped = moved * moved > residual_gate2 * floats[SIGMA2, i] and flags[IS_LINE, i] \
+                        and flags[MATCHED, i]
+                else:
+                    dropped = False
+                if dropped != dropped_before:
+                    same = False
+            floats[RESIDUAL, :points] = floats[MOVED, :points]
+            if same:
+                solved = True
+                break
+            constrained = _weigh(points, floats, flags, RESIDUAL, final, residual_gate2, limits, small, vectors)
+        else:
+            fitted = _linearize(laser, range_scale, every, x, y, yaw, gate, lookup, lookup_width, origin_cell_x,
+                                origin_cell_y, inverse_cell, table, is_line_table, min_incidence_variance, lever,
+                                index, floats, flags)
+            fit_gate = gate
+            constrained = _weigh(fitted, floats, flags, RESIDUAL, final, residual_gate2, limits, small, vectors)
+        inverse, gradient = small[3], vectors[0]
+        s0 = -(inverse[0, 0] * gradient[0] + inverse[0, 1] * gradient[1] + inverse[0, 2] * gradient[2])
+        s1 = -(inverse[1, 0] * gradient[0] + inverse[1, 1] * gradient[1] + inverse[1, 2] * gradient[2])
+        s2 = -(inverse[2, 0] * gradient[0] + inverse[2, 1] * gradient[1] + inverse[2, 2] * gradient[2])
+        x, y = x + s0, y + s1
+        yaw = (yaw + s2 / lever + math.pi) % (2.0 * math.pi) - math.pi
+        last_step = math.hypot(s0, s1) + abs(s2)
+        if not constrained:
+            s0 = s1 = s2 = 0.0
+            break
+        information = small[0]
+        a, b, c = information[0, 0], information[0, 1], information[0, 2]
+        d, e, f = information[1, 1], information[1, 2], information[2, 2]
+        step_sigmas = math.sqrt(max(a * s0 * s0 + d * s1 * s1 + f * s2 * s2
+                                    + 2.0 * (b * s0 * s1 + c * s0 * s2 + e * s1 * s2), 0.0))
+        if final and (step_sigmas < convergence_sigmas or last_step < convergence_m):
+            break
+        gate *= 0.5
+    if not solved:
+        if every > 1:  # stopped early: judged on all beams
+            fitted = _linearize(laser, range_scale, 1, x, y, yaw, gate, lookup, lookup_width, origin_cell_x,
+                                origin_cell_y, inverse_cell, table, is_line_table, min_incidence_variance, lever,
+                                index, floats, flags)
+            constrained = _weigh(fitted, floats, flags, RESIDUAL, final, residual_gate2, limits, small, vectors)
+        else:  # linearized at the final pose (unused rows do not count)
+            for i in range(fitted):
+                floats[RESIDUAL, i] += s0 * floats[0, i] + s1 * floats[1, i] + s2 * floats[2, i]
+    out[0], out[1], out[2], out[3], out[4] = x, y, yaw, iteration, constrained
 
 
 @_jit
@@ -197,17 +312,15 @@ def warm_up() -> None:
     table = np.zeros((2, 11))
     table[1, _QX] = table[1, _QY] = np.inf
     table[:, _MAP_VARIANCE] = 1.0
-    laser, scale, index = np.ones((2, 1)), np.ones(1), np.zeros(1, dtype=np.intp)
-    rows, values, flags = np.zeros((11, 1)), np.zeros((3, 1)), np.zeros((5, 1), dtype=bool)
-    for lookup in (np.zeros(0, dtype=np.int32), np.zeros(1, dtype=np.int32)):
-        linearize(laser, scale, 0.0, 0.0, 0.0, 0.1, lookup, 1, 0.0, 0.0, 1.0, index, table, np.zeros(2, bool), 0.0,
-                  1.0, rows, values[0], values[1], values[2], flags[0], flags[1], flags[2])
-    weighted, small = np.zeros((3, 1)), np.zeros((5, 3, 3))
-    weigh(rows, values[0], values[2], flags[0], flags[1], flags[2], True, 9.0, np.ones(3), flags[3], flags[4],
-          weighted, small[0], small[1], np.zeros(3), np.zeros(3), small[2], np.zeros(3, bool), small[3])
+    settings = np.array([0.1, 3, 0.03, 2, 20, 0.01, 0.1, 1e-4, 1.0, 9.0, 0.0, 1.0, 1e-6, 1.0])
+    floats, flags, index = np.zeros((FLOAT_ROWS, 1)), np.zeros((FLAG_ROWS, 1), dtype=bool), np.zeros(1, dtype=np.intp)
+    small, vectors = np.zeros((4, 3, 3)), np.zeros((3, 3))
+    refine(np.ones((2, 1)), np.ones(1), np.zeros(3), 0.1, 0.0, settings, np.zeros(1, dtype=np.int32), 1, 0.0, 0.0,
+           1.0, table, np.zeros(2, bool), index, floats, flags, small, vectors, np.zeros(5))
     for parts in (1, 2):
         columns = 3 * parts
-        covariance_meat(weighted, values[1], rows[:2], index, True, parts, np.zeros((2, columns), dtype=np.intp),
-                        np.zeros(2), np.zeros(2, bool), np.zeros((2, 1, columns), dtype=np.intp), np.zeros((2, 1)),
-                        np.zeros(columns), np.zeros(parts, bool), small[4], np.zeros((3, 3)))
+        covariance_meat(floats[WEIGHTED], floats[RANGE_VARIANCE], floats[:2], index, True, parts,
+                        np.zeros((2, columns), dtype=np.intp), np.zeros(2), np.zeros(2, bool),
+                        np.zeros((2, 1, columns), dtype=np.intp), np.zeros((2, 1)), np.zeros(columns),
+                        np.zeros(parts, bool), np.zeros((3, 3)), np.zeros((3, 3)))
     _warm = True
