@@ -703,10 +703,12 @@ class ScanToMapRegistration:
             if self._meat_buffer is None:
                 self._meat_buffer = np.zeros(self._meat_size * self._meat_columns)
                 self._meat_touched = np.zeros(self._meat_size * self._meat_parts, dtype=bool)
+                self._meat_touched_rows = np.zeros(self._meat_size * self._meat_parts, dtype=np.int64)
             registration_kernel.covariance_meat(
                 weighted, fit.range_variance, fit.normal, fit.map_index, config.map_surface_stddev > 0,
                 self._meat_parts, self._meat_keys, self._meat_weight, self._meat_extra, self._meat_extra_keys,
-                self._meat_extra_weights, self._meat_buffer, self._meat_touched, meat, map_meat)
+                self._meat_extra_weights, self._meat_buffer, self._meat_touched, self._meat_touched_rows, meat,
+                map_meat)
             meat += config.map_surface_stddev ** 2 * map_meat
         else:
             meat = (weighted * fit.range_variance) @ weighted.T

@@ -238,65 +238,64 @@ def refine(laser, range_scale, pose, gate, expected_error, settings, lookup, loo
 
 @_jit
 def covariance_meat(weighted, range_variance, normal, index, with_map, parts, keys, key_weight, extra,
-                    extra_keys, extra_weights, buffer, touched, noise_meat, map_meat):
+                    extra_keys, extra_weights, buffer, touched, touched_rows, noise_meat, map_meat):
     """The covariance's meat, split: each beam's range noise (``noise_meat``: sum of w J J^T w
     times its range variance) and, when ``with_map``, the map error's per unit variance
     (``map_meat``: as ``registration._map_error_meat``, the bincount over error groups summed in
-    ``buffer``, whose rows of three ``touched`` marks, zeroed again on the way out)."""
-    for a in range(3):
-        for b in range(3):
-            noise_meat[a, b] = 0.0
-            map_meat[a, b] = 0.0
+    ``buffer``, whose rows of three ``touched`` marks and ``touched_rows`` lists (as long as
+    ``touched``), zeroed again on the way out)."""
+    n00 = n01 = n02 = n11 = n12 = n22 = 0.0
     columns = keys.shape[1]
-    part = np.empty(columns)
-    rows_touched = np.empty(weighted.shape[1] * columns * (1 + extra_keys.shape[1]), dtype=np.int64)
+    part = np.empty(6)
     count = 0
     for i in range(weighted.shape[1]):
         w0, w1, w2 = weighted[0, i], weighted[1, i], weighted[2, i]
         if w0 == 0.0 and w1 == 0.0 and w2 == 0.0:
             continue  # not used: adds nothing
         v = range_variance[i]
-        for a in range(3):
-            for b in range(3):
-                noise_meat[a, b] += weighted[a, i] * v * weighted[b, i]
+        n00 += w0 * v * w0
+        n01 += w0 * v * w1
+        n02 += w0 * v * w2
+        n11 += w1 * v * w1
+        n12 += w1 * v * w2
+        n22 += w2 * v * w2
         if not with_map:
             continue
         if parts == 2:  # (axis, k): the shared 2D shift reaches the row through its normal
-            for a in range(2):
-                for k in range(3):
-                    part[a * 3 + k] = normal[a, i] * weighted[k, i]
+            nx, ny = normal[0, i], normal[1, i]
+            part[0], part[1], part[2], part[3], part[4], part[5] = nx * w0, nx * w1, nx * w2, ny * w0, ny * w1, ny * w2
         else:
-            for k in range(3):
-                part[k] = weighted[k, i]
+            part[0], part[1], part[2] = w0, w1, w2
         m = index[i]
-        weight = key_weight[m]
-        for column in range(columns):
-            key = keys[m, column]
-            row = key // 3
-            if not touched[row]:
-                touched[row] = True
-                rows_touched[count] = row
-                count += 1
-            buffer[key] += part[column] * weight
-        if extra[m]:
-            for g in range(extra_keys.shape[1]):
-                weight = extra_weights[m, g]
-                for column in range(columns):
-                    key = extra_keys[m, g, column]
-                    row = key // 3
-                    if not touched[row]:
-                        touched[row] = True
-                        rows_touched[count] = row
-                        count += 1
-                    buffer[key] += part[column] * weight
+        for g in range(1 + extra_keys.shape[1] if extra[m] else 1):
+            weight = key_weight[m] if g == 0 else extra_weights[m, g - 1]
+            for column in range(columns):
+                key = keys[m, column] if g == 0 else extra_keys[m, g - 1, column]
+                row = key // 3
+                if not touched[row]:
+                    touched[row] = True
+                    touched_rows[count] = row
+                    count += 1
+                buffer[key] += part[column] * weight
+    noise_meat[0, 0], noise_meat[0, 1], noise_meat[0, 2] = n00, n01, n02
+    noise_meat[1, 0], noise_meat[1, 1], noise_meat[1, 2] = n01, n11, n12
+    noise_meat[2, 0], noise_meat[2, 1], noise_meat[2, 2] = n02, n12, n22
+    m00 = m01 = m02 = m11 = m12 = m22 = 0.0
     for j in range(count):
-        row = rows_touched[j]
+        row = touched_rows[j]
         base = 3 * row
-        for a in range(3):
-            for b in range(3):
-                map_meat[a, b] += buffer[base + a] * buffer[base + b]
+        a, b, c = buffer[base], buffer[base + 1], buffer[base + 2]
+        m00 += a * a
+        m01 += a * b
+        m02 += a * c
+        m11 += b * b
+        m12 += b * c
+        m22 += c * c
         buffer[base] = buffer[base + 1] = buffer[base + 2] = 0.0
         touched[row] = False
+    map_meat[0, 0], map_meat[0, 1], map_meat[0, 2] = m00, m01, m02
+    map_meat[1, 0], map_meat[1, 1], map_meat[1, 2] = m01, m11, m12
+    map_meat[2, 0], map_meat[2, 1], map_meat[2, 2] = m02, m12, m22
 
 
 _warm = False
@@ -322,5 +321,5 @@ def warm_up() -> None:
         covariance_meat(floats[WEIGHTED], floats[RANGE_VARIANCE], floats[:2], index, True, parts,
                         np.zeros((2, columns), dtype=np.intp), np.zeros(2), np.zeros(2, bool),
                         np.zeros((2, 1, columns), dtype=np.intp), np.zeros((2, 1)), np.zeros(columns),
-                        np.zeros(parts, bool), np.zeros((3, 3)), np.zeros((3, 3)))
+                        np.zeros(parts, bool), np.zeros(parts, dtype=np.int64), np.zeros((3, 3)), np.zeros((3, 3)))
     _warm = True
