@@ -20,6 +20,8 @@ odometry errors in mobile robots", IEEE T-RA 1996, the UMBmark paper):
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,20 +99,48 @@ class WheelOdometry:
         self.rng = rng
         self._base_T_axle = np.array([geometry.axle_x, 0.0, 0.0])
         self._odom_T_axle = self._base_T_axle.copy()
-        self._last_angles: np.ndarray | None = None
+        self._axle_T_base = se2.inverse(self._base_T_axle)
+        self._last_angles: tuple[float, float] | None = None
         self._last_speed = 0.0  # m/s along the motion, for accel_slip_per_m_s2
 
     @property
     def odom_T_base(self) -> np.ndarray:
-        return se2.compose(self._odom_T_axle, se2.inverse(self._base_T_axle))
+        return se2.compose(self._odom_T_axle, self._axle_T_base)
 
     def update(self, left_angle: float, right_angle: float, dt: float | None = None) -> np.ndarray:
         """The pose after the wheels reached these angles, ``dt`` s after the last reading (needed
-        only by ``turn_slip_per_rad_s``, which grows with the yaw rate)."""
-        angles = np.array([left_angle, right_angle], dtype=float)
+        only by ``turn_slip_per_rad_s``, which grows with the yaw rate). In floats: this runs once
+        a scan, on two numbers."""
+        left, right = float(left_angle), float(right_angle)
         if self._last_angles is None:
-            self._last_angles = angles
+            self._last_angles = (left, right)
             return self.odom_T_base
+        delta_left, delta_right = left - self._last_angles[0], right - self._last_angles[1]
+        self._last_angles = (left, right)
+        noise = self.noise
+        if noise.noise_stddev_per_rad > 0:
+            draw_left, draw_right = self.rng.normal(0.0, 1.0, 2).tolist()
+            delta_left += draw_left * noise.noise_stddev_per_rad * math.sqrt(abs(delta_left))
+            delta_right += draw_right * noise.noise_stddev_per_rad * math.sqrt(abs(delta_right))
+        delta_left, delta_right = delta_left * (1.0 + noise.slip), delta_right * (1.0 - noise.slip)
+        distance, rotation = self.geometry.twist(delta_left, delta_right)
+        if noise.radius_scale_error:  # the odometry's radius: (1 + e) x the true one
+            distance, rotation = distance * (1.0 + noise.radius_scale_error), rotation * (1.0 + noise.radius_scale_error)
+        if noise.track_error:  # the odometry's track: (1 + e) x the true one
+            rotation = rotation / (1.0 + noise.track_error)
+        if noise.turn_slip_per_rad_s and dt is not None and dt > 0:
+            rotation = rotation * (1.0 + noise.turn_slip_per_rad_s * abs(rotation) / dt)
+        if noise.accel_slip_per_m_s2 and dt is not None and dt > 0:
+            speed = distance / dt
+            # speeding up (|v| growing) over-counts, braking under-counts; the true speed's change
+            acceleration = (abs(speed) - abs(self._last_speed)) / dt
+            self._last_speed = speed
+            distance = distance * max(0.0, 1.0 + noise.accel_slip_per_m_s2 * acceleration)
+        x, y, yaw = self._odom_T_axle.tolist()
+        heading = yaw + 0.5 * rotation
+        self._odom_T_axle = np.array([x + distance * math.cos(heading), y + distance * math.sin(heading),
+                                      se2.wrap_angle(yaw + rotation)])
+        return self.odom_T_base
         delta = angles - self._last_angles
         self._last_angles = angles
         noise = self.noise

@@ -69,8 +69,10 @@ class Simulation:
                                                    DEFAULT_RIM_ACCELERATION / robot.wheel_radius) if a is not None)
         from duckiesim.world import ROBOT_GEOM_GROUP
 
-        self._robot_geom = self.model.geom_group == ROBOT_GEOM_GROUP
-        self._floor_geom = self.model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
+        self._robot_geom = (self.model.geom_group == ROBOT_GEOM_GROUP).tolist()
+        # what the robot may collide with: any geom but its own and the floor
+        self._obstacle_geom = ((self.model.geom_group != ROBOT_GEOM_GROUP)
+                               & (self.model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE)).tolist()
         self._target = np.zeros(2)  # wheel joint velocities commanded, rad/s
         self._ramped = np.zeros(2)  # ... as the acceleration limit lets them follow
         self._servo_integral = np.zeros(2)
@@ -106,9 +108,8 @@ class Simulation:
 
     def map_T_base(self) -> np.ndarray:
         """True planar pose of the root link (from qpos: no lag after a step)."""
-        qpos = self.data.qpos[self._root_qpos:self._root_qpos + 7]
-        w, x, y, z = qpos[3:7]
-        return np.array([qpos[0], qpos[1], se2.quaternion_to_yaw([x, y, z, w])])
+        px, py, _, w, x, y, z = self.data.qpos[self._root_qpos:self._root_qpos + 7].tolist()
+        return np.array([px, py, math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))])  # se2.quaternion_to_yaw
 
     def base_twist(self) -> tuple[float, float]:
         """True (v, w) of the root link in its own frame."""
@@ -178,10 +179,11 @@ class Simulation:
         # The servos' integral action, once a scan: a load (the yaw moment of a centre of mass off
         # the axle, which a free-swivelling caster cannot take) costs a velocity servo a steady
         # error of load / kv; a motor controller's integrator removes it, as this does.
-        error = ramped - self.data.qvel[self._wheel_dof]
-        limit = SERVO_INTEGRAL_LIMIT * (np.abs(ramped) + 1.0)
-        self._servo_integral = np.clip(self._servo_integral + error, -limit, limit)
-        ctrl[:] = ramped + self._servo_integral
+        qvel, integral = self.data.qvel, self._servo_integral
+        for side, (speed, dof) in enumerate(zip(ramped.tolist(), self._wheel_dof)):  # two floats: no arrays
+            limit = SERVO_INTEGRAL_LIMIT * (abs(speed) + 1.0)
+            integral[side] = min(max(float(integral[side]) + (speed - float(qvel[dof])), -limit), limit)
+            ctrl[side] = speed + integral[side]
         self._scan_index += 1
         mujoco.mj_kinematics(self.model, self.data)  # xpos/xmat lag qpos by one step otherwise
         world_T_laser = self.world_T_laser()
@@ -201,12 +203,9 @@ class Simulation:
         count = self.data.ncon
         if not count:
             return ""
-        pairs = self.data.contact.geom[:count]
-        robot = self._robot_geom[pairs]
-        world = ~robot & ~self._floor_geom[pairs]
-        hits = (robot[:, 0] & world[:, 1]) | (robot[:, 1] & world[:, 0])
-        if not hits.any():
-            return ""
-        first = pairs[np.argmax(hits)]
-        other = int(first[1] if robot[np.argmax(hits), 0] else first[0])
-        return mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom {other}"
+        robot, obstacle = self._robot_geom, self._obstacle_geom
+        for first, second in self.data.contact.geom[:count].tolist():  # a few contacts: floats, not arrays
+            other = second if robot[first] and obstacle[second] else first if robot[second] and obstacle[first] else -1
+            if other >= 0:
+                return mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom {other}"
+        return ""
