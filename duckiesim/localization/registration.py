@@ -236,7 +236,8 @@ class _Linearization:
 
     __slots__ = ("map_T_laser", "iterations", "use", "inlier", "residual", "jacobian", "weighted_jacobian",
                  "gradient", "range_variance", "map_index", "normal", "information", "eigenvalues", "eigenvectors",
-                 "constrained", "num_constrained", "inverse", "gate", "matched", "is_line", "sigma2", "steep", "rows")
+                 "constrained", "num_constrained", "inverse", "gate", "matched", "is_line", "sigma2", "steep", "rows",
+                 "stats")
 
     def __init__(self, use, inlier, residual, jacobian, weighted_jacobian, gradient, range_variance, map_index,
                  normal, information, eigenvalues, eigenvectors, constrained, num_constrained, inverse):
@@ -259,6 +260,7 @@ class _Linearization:
         # what a re-weighting step (ScanToMapRegistration._reweight) reuses: the distance gate and who
         # passed it, line or not, each point's variance and incidence test, the gathered map rows
         self.gate = self.matched = self.is_line = self.sigma2 = self.steep = self.rows = None
+        self.stats = None  # (used, inliers, used residuals' sum of squares) where already counted
 
 
 def get_registration(config: RegistrationConfig, map_points_xy: np.ndarray) -> ScanToMapRegistration:
@@ -530,7 +532,7 @@ class ScanToMapRegistration:
         """``_refine`` as one compiled call (registration_kernel.refine), for a map with a lookup table."""
         kernel, lookup, count = registration_kernel, self._lookup, laser.shape[1]
         floats, flags = np.empty((kernel.FLOAT_ROWS, count)), np.empty((kernel.FLAG_ROWS, count), dtype=bool)
-        index, small, vectors, out = np.empty(count, dtype=np.intp), np.empty((4, 3, 3)), np.empty((3, 3)), np.empty(5)
+        index, small, vectors, out = np.empty(count, dtype=np.intp), np.empty((4, 3, 3)), np.empty((3, 3)), np.empty(8)
         kernel.refine(laser, range_scale, np.asarray(map_T_laser, dtype=float), float(gate), float(expected_error),
                       self._refine_settings, lookup.table, lookup.width, self._lookup_origin[0], self._lookup_origin[1],
                       lookup.inverse_cell, self._table_by_point, self._is_line, index, floats, flags, small, vectors,
@@ -542,6 +544,7 @@ class ScanToMapRegistration:
         fit.matched, fit.is_line, fit.steep = flags[kernel.MATCHED], flags[kernel.IS_LINE], flags[kernel.STEEP]
         fit.sigma2, fit.rows = floats[kernel.SIGMA2], floats[kernel.ROWS]
         fit.map_T_laser, fit.iterations = out[:3].copy(), int(out[3])
+        fit.stats = (int(out[5]), int(out[6]), float(out[7]))
         return fit
 
     def _nearest(self, points_map: np.ndarray, gate: float) -> np.ndarray:
@@ -655,18 +658,19 @@ class ScanToMapRegistration:
 
     def _judge(self, fit: _Linearization, guess, valid, num_valid, used_coarse, used_fine) -> RegistrationResult:
         config = self.config
-        num = int(np.count_nonzero(fit.use))
+        if fit.stats is not None:  # counted by the compiled refinement
+            num, inliers, squares = fit.stats
+        else:
+            num, inliers = int(np.count_nonzero(fit.use)), int(np.count_nonzero(fit.inlier))
+            used_residual = fit.residual[fit.use] if num else None
+            squares = float(used_residual @ used_residual) if num else 0.0
         if num_valid == len(valid):
             inlier_mask = fit.inlier
         else:
             inlier_mask = np.zeros(len(valid), dtype=bool)
             inlier_mask[valid] = fit.inlier
-        inlier_share = int(np.count_nonzero(fit.inlier)) / max(num_valid, 1)
-        if num:
-            used_residual = fit.residual[fit.use]
-            rms = math.sqrt(float(used_residual @ used_residual) / num)
-        else:
-            rms = float("inf")
+        inlier_share = inliers / max(num_valid, 1)
+        rms = math.sqrt(squares / num) if num else float("inf")
         eigenvalues = fit.eigenvalues.tolist()
         weakest = max(eigenvalues[0], 0.0)
         condition = eigenvalues[-1] / weakest if weakest > 0 else float("inf")
@@ -698,23 +702,23 @@ class ScanToMapRegistration:
         """
         config = self.config
         weighted = fit.weighted_jacobian
+        pose = fit.map_T_laser
         if USE_KERNEL:
-            meat, map_meat = np.empty((3, 3)), np.empty((3, 3))
+            meat, result = np.empty((3, 3)), np.empty((2, 3, 3))
             if self._meat_buffer is None:
                 self._meat_buffer = np.zeros(self._meat_size * self._meat_columns)
                 self._meat_touched = np.zeros(self._meat_size * self._meat_parts, dtype=bool)
                 self._meat_touched_rows = np.zeros(self._meat_size * self._meat_parts, dtype=np.int64)
-            registration_kernel.covariance_meat(
-                weighted, fit.range_variance, fit.normal, fit.map_index, config.map_surface_stddev > 0,
-                self._meat_parts, self._meat_keys, self._meat_weight, self._meat_extra, self._meat_extra_keys,
-                self._meat_extra_weights, self._meat_buffer, self._meat_touched, self._meat_touched_rows, meat,
-                map_meat)
-            meat += config.map_surface_stddev ** 2 * map_meat
+            if registration_kernel.covariance(
+                    weighted, fit.range_variance, fit.normal, fit.map_index, float(config.map_surface_stddev ** 2),
+                    self._meat_parts, self._meat_keys, self._meat_weight, self._meat_extra, self._meat_extra_keys,
+                    self._meat_extra_weights, self._meat_buffer, self._meat_touched, self._meat_touched_rows,
+                    fit.inverse, fit.num_constrained, float(config.yaw_lever_m), meat, result):
+                return result[0], result[1], pose
         else:
             meat = (weighted * fit.range_variance) @ weighted.T
             if config.map_surface_stddev > 0:
                 meat += config.map_surface_stddev ** 2 * self._map_error_meat(fit)
-        pose = fit.map_T_laser
         if fit.num_constrained == 3:
             # on every direction: covariance H^-1 M H^-1, information its inverse (yaw back from arc
             # length to radians, symmetric), in floats

@@ -19,7 +19,7 @@ from duckiesim.laser_kernel import AVAILABLE, _jit
 
 _NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_STDDEV = range(11)
 
-__all__ = ["AVAILABLE", "refine", "covariance_meat", "warm_up", "FLOAT_ROWS", "FLAG_ROWS", "SETTINGS"]
+__all__ = ["AVAILABLE", "refine", "covariance", "warm_up", "FLOAT_ROWS", "FLAG_ROWS", "SETTINGS"]
 
 # the per-point work arrays ``refine`` fills: floats (FLOAT_ROWS, n) and flags (FLAG_ROWS, n)
 ROWS = slice(0, 11)  # the gathered table rows (0-2: the Jacobian J, 3-5: the tangent's), yaw rows filled
@@ -159,7 +159,8 @@ def refine(laser, range_scale, pose, gate, expected_error, settings, lookup, loo
     beams while it is wide, a short step's correspondences re-gated rather than looked up again,
     stopped once a step is small against the estimate's own uncertainty). The last linearization
     is left in the work arrays (its residuals at the final pose), ``small`` and ``vectors`` (see
-    ``_weigh``); ``out``: the final (x, y, yaw), the iterations and the constrained directions."""
+    ``_weigh``); ``out``: the final (x, y, yaw), the iterations, the constrained directions, the
+    points used, the inliers and the used residuals' sum of squares."""
     inlier_gate, max_iterations, residual_gate_m = settings[0], int(settings[1]), settings[2]
     stride, min_points, relinearize_m = int(settings[3]), int(settings[4]), settings[5]
     convergence_sigmas, convergence_m, lever = settings[6], settings[7], settings[8]
@@ -233,17 +234,69 @@ def refine(laser, range_scale, pose, gate, expected_error, settings, lookup, loo
         else:  # linearized at the final pose (unused rows do not count)
             for i in range(fitted):
                 floats[RESIDUAL, i] += s0 * floats[0, i] + s1 * floats[1, i] + s2 * floats[2, i]
+    used = inliers = 0
+    squares = 0.0
+    for i in range(points):  # what judging the result needs
+        inliers += flags[INLIER, i]
+        if flags[USE, i]:
+            used += 1
+            squares += floats[RESIDUAL, i] * floats[RESIDUAL, i]
     out[0], out[1], out[2], out[3], out[4] = x, y, yaw, iteration, constrained
+    out[5], out[6], out[7] = used, inliers, squares
 
 
 @_jit
-def covariance_meat(weighted, range_variance, normal, index, with_map, parts, keys, key_weight, extra,
-                    extra_keys, extra_weights, buffer, touched, touched_rows, noise_meat, map_meat):
-    """The covariance's meat, split: each beam's range noise (``noise_meat``: sum of w J J^T w
-    times its range variance) and, when ``with_map``, the map error's per unit variance
-    (``map_meat``: as ``registration._map_error_meat``, the bincount over error groups summed in
-    ``buffer``, whose rows of three ``touched`` marks and ``touched_rows`` lists (as long as
-    ``touched``), zeroed again on the way out)."""
+def covariance(weighted, range_variance, normal, index, map_variance, parts, keys, key_weight, extra, extra_keys,
+               extra_weights, buffer, touched, touched_rows, inverse, constrained, lever, meat, result):
+    """The covariance's meat ``meat``: each beam's range noise (sum of w J J^T w times its range
+    variance) plus, when ``map_variance`` > 0, that times the map error's per unit variance (as
+    ``registration._map_error_meat``: the bincount over error groups summed in ``buffer``, whose
+    rows of three ``touched`` marks and ``touched_rows`` lists, zeroed again on the way out). With
+    every direction ``constrained`` (3), also the covariance H^-1 M H^-1 and its inverse (yaw from
+    arc length at ``lever`` back to radians, symmetric) in ``result`` (2, 3, 3), as
+    ``registration._radians_covariance_and_information`` gives them: returns True then, False when
+    the caller must (fewer directions, or a covariance whose adjugate inverse fails)."""
+    map_meat = np.empty((3, 3))
+    _meat(weighted, range_variance, normal, index, map_variance > 0.0, parts, keys, key_weight, extra, extra_keys,
+          extra_weights, buffer, touched, touched_rows, meat, map_meat)
+    for a in range(3):
+        for b in range(3):
+            meat[a, b] += map_variance * map_meat[a, b]
+    if constrained != 3:
+        return False
+    half = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            half[a, b] = inverse[a, 0] * meat[0, b] + inverse[a, 1] * meat[1, b] + inverse[a, 2] * meat[2, b]
+    full = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            full[a, b] = half[a, 0] * inverse[0, b] + half[a, 1] * inverse[1, b] + half[a, 2] * inverse[2, b]
+    scale = 1.0 / lever
+    a, e = full[0, 0], full[1, 1]
+    xy, xyaw = 0.5 * (full[0, 1] + full[1, 0]), 0.5 * (full[0, 2] + full[2, 0]) * scale
+    yyaw, yaw = 0.5 * (full[1, 2] + full[2, 1]) * scale, full[2, 2] * scale * scale
+    cov = result[0]
+    cov[0, 0], cov[0, 1], cov[0, 2] = a, xy, xyaw
+    cov[1, 0], cov[1, 1], cov[1, 2] = xy, e, yyaw
+    cov[2, 0], cov[2, 1], cov[2, 2] = xyaw, yyaw, yaw
+    # its inverse by the adjugate (registration._inverse_spd3)
+    b, c, d, f = xy, xyaw, e, yyaw
+    co_a, co_b, co_c = d * yaw - f * f, c * f - b * yaw, b * f - c * d
+    determinant = a * co_a + b * co_b + c * co_c
+    if not (determinant > 0.0 and math.isfinite(determinant)):
+        return False
+    info = result[1]
+    info[0, 0], info[0, 1], info[0, 2] = co_a / determinant, co_b / determinant, co_c / determinant
+    info[1, 0], info[1, 1], info[1, 2] = co_b / determinant, (a * yaw - c * c) / determinant, (b * c - a * f) / determinant
+    info[2, 0], info[2, 1], info[2, 2] = co_c / determinant, (b * c - a * f) / determinant, (a * d - b * b) / determinant
+    return True
+
+
+@_jit
+def _meat(weighted, range_variance, normal, index, with_map, parts, keys, key_weight, extra,
+          extra_keys, extra_weights, buffer, touched, touched_rows, noise_meat, map_meat):
+    """The meat's two parts: each beam's range noise and the map error's per unit variance."""
     n00 = n01 = n02 = n11 = n12 = n22 = 0.0
     columns = keys.shape[1]
     part = np.empty(6)
@@ -315,11 +368,11 @@ def warm_up() -> None:
     floats, flags, index = np.zeros((FLOAT_ROWS, 1)), np.zeros((FLAG_ROWS, 1), dtype=bool), np.zeros(1, dtype=np.intp)
     small, vectors = np.zeros((4, 3, 3)), np.zeros((3, 3))
     refine(np.ones((2, 1)), np.ones(1), np.zeros(3), 0.1, 0.0, settings, np.zeros(1, dtype=np.int32), 1, 0.0, 0.0,
-           1.0, table, np.zeros(2, bool), index, floats, flags, small, vectors, np.zeros(5))
+           1.0, table, np.zeros(2, bool), index, floats, flags, small, vectors, np.zeros(8))
     for parts in (1, 2):
         columns = 3 * parts
-        covariance_meat(floats[WEIGHTED], floats[RANGE_VARIANCE], floats[:2], index, True, parts,
-                        np.zeros((2, columns), dtype=np.intp), np.zeros(2), np.zeros(2, bool),
-                        np.zeros((2, 1, columns), dtype=np.intp), np.zeros((2, 1)), np.zeros(columns),
-                        np.zeros(parts, bool), np.zeros(parts, dtype=np.int64), np.zeros((3, 3)), np.zeros((3, 3)))
+        covariance(floats[WEIGHTED], floats[RANGE_VARIANCE], floats[:2], index, 1.0, parts,
+                   np.zeros((2, columns), dtype=np.intp), np.zeros(2), np.zeros(2, bool),
+                   np.zeros((2, 1, columns), dtype=np.intp), np.zeros((2, 1)), np.zeros(columns), np.zeros(parts, bool),
+                   np.zeros(parts, dtype=np.int64), np.eye(3), 3, 1.0, np.zeros((3, 3)), np.zeros((2, 3, 3)))
     _warm = True
