@@ -96,3 +96,41 @@ def test_a_fully_measured_update_floors_to_the_measurement_covariance(seed):
     assert mean_only.mahalanobis_sq == pytest.approx(full.mahalanobis_sq, rel=1e-12)
     floored = _floor_covariance(full.cov, _directions(information))
     np.testing.assert_allclose(floored, np.linalg.inv(information), rtol=1e-6, atol=1e-14)
+
+
+def test_the_compiled_update_is_the_numpy_one(monkeypatch):
+    """ekf_kernel's fully measured update gives ekf-icp's numpy path's state, covariance and verdict:
+    accepted, gated out, and handing a scan that misses a direction (a corridor) back to it."""
+    from types import SimpleNamespace
+
+    from duckiesim import runner
+    from duckiesim.config import RunConfig
+    from duckiesim.localization import ekf_icp, ekf_kernel
+
+    if not ekf_kernel.AVAILABLE:
+        pytest.skip("numba is not installed: the numpy path is the only one")
+    localizer = runner.prepare(RunConfig(duration=1.0, localizer="ekf-icp")).localizer
+    rng = np.random.default_rng(17)
+    outcomes = {"accepted": 0, "rejected": 0, "partial": 0}
+    for trial in range(60):
+        state = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi)])
+        cov = _spd(rng, 1e-6, 1e-2)
+        information = _spd(rng, 1e3, 1e7)
+        if trial % 3 == 2:  # nothing along one direction
+            values, vectors = np.linalg.eigh(information)
+            information = (vectors[:, 1:] * values[1:]) @ vectors[:, 1:].T
+        far = 0.5 if trial % 4 == 1 else 1e-3
+        measured = state + rng.normal(0, far, 3)
+        jacobian = localizer._laser_jacobian(state)
+        result = SimpleNamespace(information=information)
+        answers = {}
+        for compiled in (False, True):
+            monkeypatch.setattr(ekf_icp, "USE_KERNEL", compiled)
+            localizer.state, localizer.cov = state.copy(), cov.copy()
+            accepted = localizer._fuse(measured.copy(), result, jacobian)
+            answers[compiled] = (accepted, localizer.state.copy(), localizer.cov.copy())
+        assert answers[True][0] == answers[False][0]
+        np.testing.assert_allclose(answers[True][1], answers[False][1], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(answers[True][2], answers[False][2], rtol=1e-9, atol=1e-18)
+        outcomes["partial" if trial % 3 == 2 else "accepted" if answers[True][0] else "rejected"] += 1
+    assert all(outcomes.values()), outcomes

@@ -35,13 +35,17 @@ from scipy.linalg.lapack import dsyevd as _dsyevd
 
 from duckiesim import se2
 from duckiesim.errors import ConfigError
-from duckiesim.localization import ekf
+from duckiesim.localization import ekf, ekf_kernel
 from duckiesim.localization.base import Drawables, Estimate, Localizer, LocalizerContext, Measurement
 from duckiesim.localization.deskew import deskew
 from duckiesim.localization.registration import get_registration
 from duckiesim.localization.settings import LocalizerConfig
 from duckiesim.maps import beams_through_walls, grid_to_points
 from duckiesim.scan import scan_to_points
+
+# the fully measured update as one compiled call (ekf_kernel), else numpy (tests switch it off to
+# hold the two equal)
+USE_KERNEL = ekf_kernel.AVAILABLE
 
 
 def _floats(values) -> list:
@@ -295,6 +299,10 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         self.symmetric_max = 0
         self.symmetric_poses: list[np.ndarray] = []
         super().__init__(context)
+        probability = self.config.gate_probability  # the gate for 0-3 measured degrees of freedom
+        self._gate_thresholds = np.array([math.inf if probability is None else ekf._chi2_bound(probability, dof)
+                                          for dof in range(4)])
+        ekf_kernel.warm_up()
 
     @property
     def supports_unknown_start(self) -> bool:
@@ -323,6 +331,14 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         return motion
 
     def _fuse(self, measured_map_T_base, result, jacobian) -> bool:
+        if USE_KERNEL:  # every direction measured: one compiled call (else 0, and the general path)
+            state, cov = np.empty(3), np.empty((3, 3))
+            outcome = ekf_kernel.fuse_fully_measured(self.state, self.cov, measured_map_T_base, jacobian,
+                                                     result.information, self._gate_thresholds, state, cov)
+            if outcome:
+                if outcome == 1:
+                    self.state, self.cov = state, cov
+                return outcome == 1
         # the laser pose is a function of the base pose: information maps as J^T I J
         information = jacobian.T @ result.information @ jacobian
         directions = _directions(information)
