@@ -409,6 +409,8 @@ class ScanToMapRegistration:
         laser = points_laser.T  # (2, N): a copy only if the points are not stored that way already
         if not laser.flags.c_contiguous:
             laser = np.ascontiguousarray(laser)
+        if USE_KERNEL:
+            return self._register_compiled(laser, guess, guess_cov)
         x, y = laser
         range2 = x * x  # (non-finite points give inf or NaN here, which the test below drops)
         range2 += y * y
@@ -443,6 +445,34 @@ class ScanToMapRegistration:
         # 4-5. judge it, and give the covariance and information of the geometry and noise
         return self._judge(fit, guess, valid, count, used_coarse, used_fine)
 
+    def _register_compiled(self, laser, guess, guess_cov) -> RegistrationResult:
+        """``register`` from step 1 on, the valid points, their ranges' sum and their range
+        variances taken in one compiled pass (registration_kernel.valid_points)."""
+        config = self.config
+        total = laser.shape[1]
+        valid, compact, range_scale = np.empty(total, dtype=bool), np.empty((2, total)), np.empty(total)
+        count, range_sum = registration_kernel.valid_points(laser, self._sigma_range2, valid, compact, range_scale)
+        if count < config.min_points:
+            return self._failed(f"only {count} valid points (< {config.min_points})", guess, total)
+        if count < total:
+            compact, range_scale = np.ascontiguousarray(compact[:, :count]), range_scale[:count]
+        pose = guess
+        used_coarse = self._needs_coarse(guess_cov)
+        if used_coarse:
+            pose = self._align(compact.T, pose, self._coarse_map, config.coarse_scan_voxel_m,
+                               config.coarse_max_correspondence_m, config.coarse_kernel_m2)
+        used_fine = config.fine_stage == "always" or (config.fine_stage == "after-coarse" and used_coarse)
+        if used_fine:
+            pose = self._align(compact.T, pose, self._fine_map, config.fine_scan_voxel_m,
+                               config.fine_max_correspondence_m, config.fine_kernel_m2)
+        if used_coarse or used_fine:
+            gate, expected_error = config.refine_initial_gate_m, np.inf
+        else:
+            expected_error = self._expected_error_of_mean_range(range_sum / count, guess_cov)
+            gate = min(max(expected_error, config.inlier_gate_m), config.refine_initial_gate_m)
+        fit = self._refine(compact, range_scale, pose, gate, expected_error)
+        return self._judge(fit, guess, valid, count, used_coarse, used_fine)
+
     # ------------------------------------------------------------------------------------------
     def _needs_coarse(self, guess_cov) -> bool:
         if guess_cov is None:
@@ -458,9 +488,13 @@ class ScanToMapRegistration:
     @staticmethod
     def _expected_error(beam_range, guess_cov) -> float:
         """How far (3 sigma) a typical scan point may land from its true place, given the guess."""
+        return ScanToMapRegistration._expected_error_of_mean_range(float(beam_range.sum()) / len(beam_range),
+                                                                   guess_cov)
+
+    @staticmethod
+    def _expected_error_of_mean_range(mean_range: float, guess_cov) -> float:
         cov = np.asarray(guess_cov, dtype=float)
         position_std = math.sqrt(_largest_eigenvalue_2x2(cov))
-        mean_range = float(beam_range.sum()) / len(beam_range)
         return float(3.0 * (position_std + math.sqrt(max(float(cov[2, 2]), 0.0)) * mean_range))
 
     def _align(self, points, map_T_laser, voxel_map, scan_voxel, max_distance, kernel) -> np.ndarray:

@@ -19,7 +19,7 @@ from duckiesim.laser_kernel import AVAILABLE, _jit
 
 _NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_STDDEV = range(11)
 
-__all__ = ["AVAILABLE", "refine", "covariance", "warm_up", "FLOAT_ROWS", "FLAG_ROWS", "SETTINGS"]
+__all__ = ["AVAILABLE", "valid_points", "refine", "covariance", "warm_up", "FLOAT_ROWS", "FLAG_ROWS", "SETTINGS"]
 
 # the per-point work arrays ``refine`` fills: floats (FLOAT_ROWS, n) and flags (FLAG_ROWS, n)
 ROWS = slice(0, 11)  # the gathered table rows (0-2: the Jacobian J, 3-5: the tangent's), yaw rows filled
@@ -33,6 +33,26 @@ SETTINGS = ("inlier_gate_m", "refine_max_iterations", "residual_gate_m", "refine
             "refine_relinearize_m", "refine_convergence_sigmas", "refine_convergence_m", "yaw_lever_m",
             "residual_gate2", "min_incidence_variance", "max_constrained_information_floor",
             "min_relative_information", "min_information_over_normal_noise")
+
+
+@_jit
+def valid_points(laser, range_variance, valid, compact, range_scale):
+    """The (2, N) ``laser`` points that are finite and not at the laser itself: ``valid`` marks
+    them, ``compact`` and ``range_scale`` (the range variance over the squared range) hold them
+    first. Returns (how many, the sum of their ranges)."""
+    count = 0
+    range_sum = 0.0
+    for i in range(laser.shape[1]):
+        x, y = laser[0, i], laser[1, i]
+        range2 = x * x + y * y
+        ok = range2 > 1e-12 and math.isfinite(range2)
+        valid[i] = ok
+        if ok:
+            compact[0, count], compact[1, count] = x, y
+            range_scale[count] = range_variance / range2
+            range_sum += math.sqrt(range2)
+            count += 1
+    return count, range_sum
 
 
 @_jit
@@ -369,6 +389,7 @@ def warm_up() -> None:
     small, vectors = np.zeros((4, 3, 3)), np.zeros((3, 3))
     refine(np.ones((2, 1)), np.ones(1), np.zeros(3), 0.1, 0.0, settings, np.zeros(1, dtype=np.int32), 1, 0.0, 0.0,
            1.0, table, np.zeros(2, bool), index, floats, flags, small, vectors, np.zeros(8))
+    valid_points(np.ones((2, 1)), 1.0, np.zeros(1, bool), np.zeros((2, 1)), np.zeros(1))
     for parts in (1, 2):
         columns = 3 * parts
         covariance(floats[WEIGHTED], floats[RANGE_VARIANCE], floats[:2], index, 1.0, parts,
