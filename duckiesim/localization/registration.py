@@ -576,7 +576,7 @@ class ScanToMapRegistration:
                              floats[_NX:_NY + 1], small[0], vectors[1], small[2], vectors[2] > 0.0, int(out[4]),
                              small[3])
         fit.matched, fit.is_line, fit.steep = flags[kernel.MATCHED], flags[kernel.IS_LINE], flags[kernel.STEEP]
-        fit.sigma2, fit.rows = floats[kernel.SIGMA2], floats[kernel.ROWS]
+        fit.sigma2 = floats[kernel.SIGMA2]  # (no fit.rows: the compiled refinement re-gates by itself)
         fit.map_T_laser, fit.iterations = out[:3].copy(), int(out[3])
         fit.stats = (int(out[5]), int(out[6]), float(out[7]))
         return fit

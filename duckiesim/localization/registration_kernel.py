@@ -22,8 +22,8 @@ _NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_ST
 __all__ = ["AVAILABLE", "valid_points", "refine", "covariance", "warm_up", "FLOAT_ROWS", "FLAG_ROWS", "SETTINGS"]
 
 # the per-point work arrays ``refine`` fills: floats (FLOAT_ROWS, n) and flags (FLAG_ROWS, n)
-ROWS = slice(0, 11)  # the gathered table rows (0-2: the Jacobian J, 3-5: the tangent's), yaw rows filled
-RESIDUAL, RANGE_VARIANCE, SIGMA2, MOVED = 11, 12, 13, 14  # MOVED: the residuals a short step moves to
+JACOBIANS = slice(0, 6)  # J (0-2) and the tangent's (3-5): the normal and tangent gathered, the yaw rows filled
+RESIDUAL, RANGE_VARIANCE, SIGMA2, MOVED = 11, 12, 13, 14  # (rows 6-10 unused)  # MOVED: the residuals a short step moves to
 WEIGHTED = slice(15, 18)  # J / sigma^2 where used, else 0
 FLOAT_ROWS = 18
 MATCHED, IS_LINE, STEEP, INLIER, USE = range(5)
@@ -78,9 +78,8 @@ def _linearize(laser, range_scale, every, x, y, yaw, gate, lookup, lookup_width,
         k = lookup[min(max(flat, 0), cells - 1)]
         index[j] = k
         entry = table[k]
-        for r in range(11):
-            floats[r, j] = entry[r]
         nx, ny = entry[_NX], entry[_NY]
+        floats[_NX, j], floats[_NY, j], floats[_TX, j], floats[_TY, j] = nx, ny, entry[_TX], entry[_TY]
         dx, dy = px - entry[_QX], py - entry[_QY]
         flags[MATCHED, j] = dx * dx + dy * dy <= gate2
         floats[RESIDUAL, j] = (nx * px + ny * py) - entry[_OFFSET]
@@ -318,7 +317,6 @@ def _meat(weighted, range_variance, normal, index, with_map, parts, keys, key_we
           extra_keys, extra_weights, buffer, touched, touched_rows, noise_meat, map_meat):
     """The meat's two parts: each beam's range noise and the map error's per unit variance."""
     n00 = n01 = n02 = n11 = n12 = n22 = 0.0
-    columns = keys.shape[1]
     part = np.empty(6)
     count = 0
     for i in range(weighted.shape[1]):
@@ -342,14 +340,18 @@ def _meat(weighted, range_variance, normal, index, with_map, parts, keys, key_we
         m = index[i]
         for g in range(1 + extra_keys.shape[1] if extra[m] else 1):
             weight = key_weight[m] if g == 0 else extra_weights[m, g - 1]
-            for column in range(columns):
-                key = keys[m, column] if g == 0 else extra_keys[m, g - 1, column]
-                row = key // 3
+            if weight == 0.0:
+                continue  # (a padding slot: adds nothing)
+            for h in range(parts):  # each (group, axis) row's three columns are consecutive keys
+                row = (keys[m, 3 * h] if g == 0 else extra_keys[m, g - 1, 3 * h]) // 3
                 if not touched[row]:
                     touched[row] = True
                     touched_rows[count] = row
                     count += 1
-                buffer[key] += part[column] * weight
+                base = 3 * row
+                buffer[base] += part[3 * h] * weight
+                buffer[base + 1] += part[3 * h + 1] * weight
+                buffer[base + 2] += part[3 * h + 2] * weight
     noise_meat[0, 0], noise_meat[0, 1], noise_meat[0, 2] = n00, n01, n02
     noise_meat[1, 0], noise_meat[1, 1], noise_meat[1, 2] = n01, n11, n12
     noise_meat[2, 0], noise_meat[2, 1], noise_meat[2, 2] = n02, n12, n22
