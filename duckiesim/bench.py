@@ -364,7 +364,7 @@ EKF_ICP_STAGES = (
     ("localizer", "_predict", "prediction"),
     ("registration", "register", "registration_setup"),  # checks, valid beams, the first gate
     ("registration", "_align", "coarse_alignment"),  # kiss-icp, only when the prediction is uncertain
-    ("registration", "_nearest", "nearest_surface_lookup"),
+    ("registration", "_nearest", "nearest_surface_lookup"),  # (numpy path: compiled, it is in gauss_newton)
     ("registration", "_refine", "gauss_newton"),  # the point-to-line steps, less their lookups
     ("registration", "_judge", "covariance_and_judging"),
     ("localizer", "_fuse", "ekf_update"),
@@ -496,7 +496,48 @@ def bench_worlds(quick: bool) -> dict:
     return figures
 
 
-SCAN_COST_QUICK_GEOMS = (250, 2800)  # --quick: two buildings, walls as map worlds build them (bodies)
+def bench_building(quick: bool) -> dict:
+    """A real building as the world: the Intel lab's map (from GMapping's poses, as bench_replay
+    builds it) made a world (about 3,600 wall boxes, nearly all within the 30 m laser's reach), the
+    planned exploration tour driven without a localizer and with ekf-icp (localized on that map):
+    the runs' realtime factors, ekf-icp's per-scan time, its ATE and NEES."""
+    import tempfile
+
+    from duckiesim.config import RunConfig
+    from duckiesim.logmap import LogMapOptions, build_log_map, log_mapping_defaults
+    from duckiesim.runner import execute, prepare
+
+    found = intel_data()
+    if found is None:
+        return {"building_intel": "skipped: no Intel data (data/intel/, $DUCKIESIM_INTEL)"}
+    duration = 10.0 if quick else 60.0
+    figures = {}
+    with tempfile.TemporaryDirectory(prefix="duckiesim-bench-") as folder:
+        prefix = Path(folder) / "intel"
+        mapped = build_log_map(LogMapOptions(source=str(found[0]), poses=str(found[1])), log_mapping_defaults(),
+                               prefix, progress=False)
+        if mapped["interrupted"]:
+            raise KeyboardInterrupt
+        world = str(prefix.with_suffix(".yaml"))
+        for name in ("none", "ekf-icp"):
+            setup = prepare(RunConfig(world=world, trajectory="explore", duration=duration, localizer=name))
+            figures["building_intel_geoms"] = int(setup.simulation.model.ngeom)
+            key = name.replace("-", "_")
+            if name == "none":
+                log, _, wall = execute(setup, progress=False)
+                figures[f"building_intel_run_{key}_realtime_factor"] = float(log.stamps[-1]) / wall
+                continue
+            metrics, step_us, wall = _timed_run(setup)
+            figures.update({f"building_intel_run_{key}_realtime_factor": metrics["sim_seconds"] / wall,
+                            f"building_intel_localize_{key}_us_median": float(np.median(step_us)),
+                            f"building_intel_localize_{key}_us_p95": float(np.percentile(step_us, 95)),
+                            f"building_intel_{key}_ate_rmse_m": metrics["ate_rmse_m"],
+                            f"building_intel_{key}_nees_mean": metrics["nees_mean"],
+                            f"building_intel_collisions": metrics["collisions"]})
+    return figures
+
+
+SCAN_COST_QUICK_GEOMS = (250, 2800)  # --quick: two buildings, walls as map worlds build them (boxes)
 
 
 def bench_scan_cost(quick: bool) -> tuple[dict, str]:
@@ -505,7 +546,7 @@ def bench_scan_cost(quick: bool) -> tuple[dict, str]:
     from duckiesim.laser_cost import GEOM_COUNTS, scan_cost_table
 
     table = scan_cost_table(SCAN_COST_QUICK_GEOMS if quick else GEOM_COUNTS,
-                            ("bodies",) if quick else ("bodies", "boxes"), quick=quick)
+                            ("boxes",) if quick else ("boxes", "bodies"), quick=quick)
     figures = {"scan_cost_default_geoms": table["default"]["geoms"], "scan_cost_default_us": table["default"]["scan_us"]}
     for row in table["rows"]:
         name = f"scan_cost_{row['geoms']}_geoms_{row['walls']}"
@@ -526,6 +567,7 @@ def run_bench(json_path: Path | None = None, quick: bool = False) -> dict:
     figures["localize_ekf_icp_over_multiray_raw_p95"] = figures["localize_ekf_icp_us_p95"] / raw
     figures.update(bench_stages(quick))
     figures.update(bench_worlds(quick))
+    figures.update(bench_building(quick))
     figures.update(bench_replay(quick, figures))
     figures.update(bench_mapping(quick))
     figures.update(bench_log_mapping(quick))

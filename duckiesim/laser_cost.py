@@ -7,32 +7,33 @@ plus noise) at the same free poses in each representation of the walls
 (``world_from_map.WALLS``), beside the default world's, in interleaved rounds (machines here
 are shared: the ratio to the default world is what travels). Each world's true ranges are
 checked against the map's exact cell traversal (``maps.raycast_grid``): a representation that
-is fast and wrong shows here. Also reported: the physics step (``mj_step``; static geoms cost
-``mj_kinematics`` every step) and the time to build the world.
+is fast and wrong shows here. Also reported: the physics step (``mj_step``; with sleeping on,
+static geoms cost its broad phase, not its kinematics) and the time to build the world.
 
 ``speckle_build_seconds``: how long a speckled map (isolated occupied cells) takes to become a
 world, or to be refused as one.
 
-Measured here (2 shared cores; ``scan_cost_table(walls=("boxes", "bodies", "meshes"))``, 8 poses,
-5 rounds), scan / physics step, the default world (20 geoms) 188 us / 8.3 us:
+Measured here with MuJoCo 4.2.0 (2 shared cores; ``duckiesim bench``, 8 poses, 5 rounds), scan /
+physics step (sleeping on: ``duckiesim.world``), the default world (20 geoms) 187 us / 7.8 us:
 
-| geoms as boxes | boxes (as before) | bodies (kept) | meshes (not kept) |
-|---|---|---|---|
-| 250 | 1.10 ms / 12.5 us | 0.99 ms / 15.2 us | 2.07 ms / 12.5 us |
-| 1,300 | 3.90 ms / 25.4 us | 2.29 ms / 41.2 us | 5.06 ms / 26.4 us |
-| 2,800 | 5.50 ms / 41.3 us | 2.55 ms / 77.2 us | 6.41 ms / 41.0 us |
-| 10,000 | 10.4 ms / 108 us | 4.87 ms / 244 us | 13.0 ms / 111 us |
+| geoms as boxes | boxes (kept) | bodies of 64 boxes |
+|---|---|---|
+| 250 | 219 us (1.2x) | 217 us (1.2x) |
+| 1,300 | 289 us (1.5x) | 285 us (1.5x) |
+| 2,800 | 353 us (1.9x) / 26 us | 337 us (1.8x) / 80 us |
+| 10,000 | 499 us (2.7x) / 18 us | 454 us (2.4x) / 263 us |
 
-The Intel lab map as a world (3,160 rectangles): boxes 10.2 ms, bodies 4.1 ms, meshes 5.8 ms a
-scan. Bodies of 16 to 512 boxes (2,800): 64 scans fastest (3.1 ms against 3.3-4.7 ms in that
-run). Not kept either: the meshes cost what their BVH costs, which ``mj_multiRay`` walks without
-an early exit along each ray's whole line (the Intel rays cross 37 faces on average), plus the
-invisible boxes still looped over; a height field for the laser took 4.4 s a scan
-(``mj_rayHfield`` tests every cell under a ray's bounding box) and was wrong by up to 5.7 m (its
-walls are slopes between samples); geom groups cull nothing here (the laser's group mask is
-fixed and every wall is in range). ``mj_multiRay`` tests every body's bounding sphere and every
-geom of the bodies a ray meets on every ray, so no exact representation makes a building's scan
-cost that of an empty room.
+(MuJoCo 4.0.1 took 5.50 ms a scan for the 2,800 boxes, 2.55 ms grouped in bodies.) The cost is
+``mj_multiRay``'s pass over the geoms within its cutoff (the laser's range_max): about 0.2 us a
+geom a scan, so a building whose walls are all within range costs most. The Intel lab map as a
+world (3,583 geoms, nearly all within the 30 m range): 550-900 us a scan; its cost falls with the
+cutoff (10 m: 0.73x, 5 m: 0.55x of the 30 m figure). Grouping the boxes in static bodies saves 5%
+of a scan and costs the broad phase 10x (a step of 80 against 26 us), so the walls stay on the
+world body. Not kept either: merged meshes (the boxes invisible, the outline as meshes a 10 m tile
+each) scan no faster (the Intel map) or 3x slower (the 2,800-box building): the invisible boxes
+still cost their pass; a height field for the laser
+took 4.4 s a scan (``mj_rayHfield`` tests every cell under a ray's bounding box) and was wrong by up
+to 5.7 m (its walls are slopes between samples).
 """
 
 from __future__ import annotations

@@ -36,12 +36,23 @@ def test_bench_writes_all_figures(tmp_path, capsys):
     # the table of scan time against geoms: every building's scans exact, each costlier than the default's
     assert "| geoms (as boxes) |" in out and "| 2,800 |" in out
     for geoms in (250, 2800):
-        assert figures[f"scan_cost_{geoms}_geoms_bodies_max_range_error_m"] < 1e-3
-        assert figures[f"scan_cost_{geoms}_geoms_bodies_us"] > figures["scan_cost_default_us"] > 0
+        assert figures[f"scan_cost_{geoms}_geoms_boxes_max_range_error_m"] < 1e-3
+        assert figures[f"scan_cost_{geoms}_geoms_boxes_us"] > figures["scan_cost_default_us"] > 0
+    # a real building as the world (the Intel lab's map): driven without a collision, localized on
+    # the map it was made from as exactly as the issue asks (5 mm)
+    if "building_intel" not in figures:
+        assert figures["building_intel_geoms"] > 3000 and figures["building_intel_collisions"] == 0
+        for key in ("building_intel_run_none_realtime_factor", "building_intel_run_ekf_icp_realtime_factor",
+                    "building_intel_localize_ekf_icp_us_median", "building_intel_localize_ekf_icp_us_p95"):
+            assert math.isfinite(figures[key]) and figures[key] > 0, key
+        assert figures["building_intel_ekf_icp_ate_rmse_m"] < 0.005
+        assert 0.5 < figures["building_intel_ekf_icp_nees_mean"] < 6.0
 
     # the per-scan budget of ekf-icp, stage by stage, adding up to its total; every scan corrected
+    # (the nearest-surface lookups are inside the compiled refinement, hence in gauss_newton, with numba)
+    assert figures["stage_nearest_surface_lookup_us_per_scan"] >= 0.0
     stages = [f"stage_{stage}_us_per_scan" for stage in
-              ("scan_to_points", "prediction", "registration_setup", "nearest_surface_lookup", "gauss_newton",
+              ("scan_to_points", "prediction", "registration_setup", "gauss_newton",
                "covariance_and_judging", "ekf_update", "health_and_see_through", "localizer_glue")]
     for key in stages + ["stage_laser_us_per_scan", "stage_physics_us_per_scan", "stage_logging_us_per_scan",
                          "stage_driver_us_per_scan", "localize_ekf_icp_over_multiray_raw_median"]:
