@@ -14,16 +14,10 @@ import math
 
 import numpy as np
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency; this keeps the numpy path usable
-    numba = None
+from duckiesim.compiled import AVAILABLE
+from duckiesim.compiled import jit as _jit
 
-AVAILABLE = numba is not None
-
-
-def _jit(function):
-    return numba.njit(cache=True, nogil=True)(function) if AVAILABLE else function
+__all__ = ["AVAILABLE", "directions", "ideal_scan", "point_velocity", "scan", "settings", "SETTINGS"]
 
 
 @_jit

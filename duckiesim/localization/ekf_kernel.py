@@ -13,7 +13,8 @@ import math
 
 import numpy as np
 
-from duckiesim.laser_kernel import AVAILABLE, _jit
+from duckiesim.compiled import AVAILABLE
+from duckiesim.compiled import jit as _jit
 
 _EPS = float(np.finfo(float).eps)
 

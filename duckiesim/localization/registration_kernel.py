@@ -15,7 +15,8 @@ import math
 
 import numpy as np
 
-from duckiesim.laser_kernel import AVAILABLE, _jit
+from duckiesim.compiled import AVAILABLE
+from duckiesim.compiled import jit as _jit
 
 _NX, _NY, _J_YAW, _TX, _TY, _T_YAW, _OFFSET, _QX, _QY, _MAP_VARIANCE, _NORMAL_STDDEV = range(11)
 
