@@ -166,9 +166,11 @@ class PurePursuit:
         self.finished = False
         self._index = 0
         self._window = max(4, int(2.0 * route.lookahead / 0.05))
-        # path indices from any point on, a window long (around the loop's end for a loop)
-        self._indices = np.arange(len(self.path) + self._window) % len(self.path) if route.loop else \
-            np.arange(len(self.path) + self._window)
+        # path indices from any point on, a window long (around the loop's end for a loop), and the
+        # path as floats: the per-scan search runs over a few points
+        self._indices_list = (np.arange(len(self.path) + self._window) % len(self.path)).tolist() if route.loop else \
+            list(range(len(self.path) + self._window))
+        self._points = [tuple(point) for point in self.path.tolist()]
 
     def pose_at(self, index: int) -> np.ndarray:
         """The path's point ``index`` with the heading of the path there."""
@@ -196,19 +198,25 @@ class PurePursuit:
             return 0.0, 0.0
         route, path = self.route, self.path
         x, y, yaw = (float(value) for value in map_T_base[:3])
-        position = np.array([x, y])
+        points, count = self._points, len(self._points)
         # Search the closest point only a little ahead of the last one: paths cross themselves.
-        ahead = self._indices[self._index:self._index + self._window]
-        if not route.loop:
-            ahead = ahead[ahead < len(path)]
-        self._index = int(ahead[np.argmin(_squared_distances(path[ahead], position))])
-        if not route.loop and self._index >= len(path) - 1 - END_POINTS and \
-                math.hypot(path[-1, 0] - x, path[-1, 1] - y) < END_TOLERANCE_M:
+        # (In floats: a window of a few points, 40 times a simulated second.)
+        closest, nearest = self._index, math.inf
+        for index in self._indices_list[self._index:self._index + self._window]:
+            if not route.loop and index >= count:
+                break
+            px, py = points[index]
+            gap = (px - x) * (px - x) + (py - y) * (py - y)
+            if gap < nearest:
+                closest, nearest = index, gap
+        self._index = closest
+        if not route.loop and self._index >= count - 1 - END_POINTS and \
+                math.hypot(points[-1][0] - x, points[-1][1] - y) < END_TOLERANCE_M:
             self.finished = True
             return 0.0, 0.0
-        target_index = self._lookahead_point(position)
+        target_index = self._lookahead_point(x, y)
         c, s = math.cos(yaw), math.sin(yaw)
-        dx, dy = float(path[target_index, 0]) - x, float(path[target_index, 1]) - y
+        dx, dy = points[target_index][0] - x, points[target_index][1] - y
         ahead_m, left_m = c * dx + s * dy, c * dy - s * dx  # the target in the base frame
         distance = math.hypot(ahead_m, left_m)
         alpha = math.atan2(left_m, ahead_m)
@@ -221,27 +229,19 @@ class PurePursuit:
         w = min(max(v * curvature, -route.max_turn_rate), route.max_turn_rate)
         return v, w
 
-    def _lookahead_point(self, position: np.ndarray) -> int:
+    def _lookahead_point(self, x: float, y: float) -> int:
         """The first path point from the closest one on that is at least the lookahead away (the
-        path's end if none is, or the closest one again after a whole lap), a window at a time."""
-        path, loop, lookahead2 = self.path, self.route.loop, self.route.lookahead ** 2
-        start, searched = self._index, 0
-        while searched < len(path):
-            ahead = self._indices[start:start + min(self._window, len(path) - searched)]
-            if not loop:
-                ahead = ahead[ahead < len(path)]
-            far = np.flatnonzero(_squared_distances(path[ahead], position) >= lookahead2)
-            if len(far):
-                return int(ahead[far[0]])
-            if not loop and ahead[-1] == len(path) - 1:
-                return len(path) - 1
-            start, searched = (int(ahead[-1]) + 1) % len(path), searched + len(ahead)
-        return self._index
-
-
-def _squared_distances(points: np.ndarray, position: np.ndarray) -> np.ndarray:
-    gap = points - position
-    return np.einsum("ij,ij->i", gap, gap)
+        path's end if none is, or the closest one again after a whole lap)."""
+        points, count, lookahead2 = self._points, len(self._points), self.route.lookahead ** 2
+        index = self._index
+        for _ in range(count):
+            px, py = points[index]
+            if (px - x) * (px - x) + (py - y) * (py - y) >= lookahead2:
+                return index
+            if not self.route.loop and index == count - 1:
+                return index
+            index = (index + 1) % count
+        return index
 
 
 class TimedDriver:
