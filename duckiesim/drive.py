@@ -99,13 +99,17 @@ class WheelOdometry:
         self.rng = rng
         self._base_T_axle = np.array([geometry.axle_x, 0.0, 0.0])
         self._odom_T_axle = self._base_T_axle.copy()
-        self._axle_T_base = se2.inverse(self._base_T_axle)
+        self._axle_T_base = tuple(se2.inverse(self._base_T_axle).tolist())
         self._last_angles: tuple[float, float] | None = None
         self._last_speed = 0.0  # m/s along the motion, for accel_slip_per_m_s2
 
     @property
     def odom_T_base(self) -> np.ndarray:
-        return se2.compose(self._odom_T_axle, self._axle_T_base)
+        """se2.compose(odom_T_axle, axle_T_base), in floats (once a scan)."""
+        x, y, yaw = self._odom_T_axle.tolist()
+        bx, by, byaw = self._axle_T_base
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([x + c * bx - s * by, y + s * bx + c * by, se2.wrap_angle(yaw + byaw)])
 
     def update(self, left_angle: float, right_angle: float, dt: float | None = None) -> np.ndarray:
         """The pose after the wheels reached these angles, ``dt`` s after the last reading (needed

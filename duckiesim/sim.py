@@ -42,6 +42,8 @@ class Simulation:
                  doors=None):
         self.world = world
         self.robot = robot
+        self._base_R_laser = np.ascontiguousarray(robot.base_T_laser_3d[:3, :3])
+        self._base_t_laser = np.ascontiguousarray(robot.base_T_laser_3d[:3, 3])
         config = config if config is not None else SimulationConfig()
         self.config = config
         self.model = world.model
@@ -124,10 +126,14 @@ class Simulation:
         return left * float(self.data.qpos[self._wheel_qpos[0]]), right * float(self.data.qpos[self._wheel_qpos[1]])
 
     def world_T_laser(self) -> np.ndarray:
-        world_T_base = np.eye(4)
-        world_T_base[:3, :3] = self.data.xmat[self._root_body].reshape(3, 3)
-        world_T_base[:3, 3] = self.data.xpos[self._root_body]
-        return world_T_base @ self.robot.base_T_laser_3d
+        """world_T_base @ base_T_laser_3d from the root body's kinematics."""
+        rotation = self.data.xmat[self._root_body].reshape(3, 3)
+        world_T_laser = np.empty((4, 4))
+        np.matmul(rotation, self._base_R_laser, out=world_T_laser[:3, :3])
+        world_T_laser[:3, 3] = rotation @ self._base_t_laser
+        world_T_laser[:3, 3] += self.data.xpos[self._root_body]
+        world_T_laser[3] = (0.0, 0.0, 0.0, 1.0)
+        return world_T_laser
 
     def teleport(self, map_T_base: np.ndarray) -> None:
         """Move the robot (at rest) to a pose; encoders and odometry are not told (kidnapping)."""
