@@ -21,7 +21,6 @@ odometry errors in mobile robots", IEEE T-RA 1996, the UMBmark paper):
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,29 +142,5 @@ class WheelOdometry:
         x, y, yaw = self._odom_T_axle.tolist()
         heading = yaw + 0.5 * rotation
         self._odom_T_axle = np.array([x + distance * math.cos(heading), y + distance * math.sin(heading),
-                                      se2.wrap_angle(yaw + rotation)])
-        return self.odom_T_base
-        delta = angles - self._last_angles
-        self._last_angles = angles
-        noise = self.noise
-        if noise.noise_stddev_per_rad > 0:
-            delta = delta + self.rng.normal(0.0, 1.0, 2) * noise.noise_stddev_per_rad * np.sqrt(np.abs(delta))
-        delta = delta * np.array([1.0 + noise.slip, 1.0 - noise.slip])
-        distance, rotation = self.geometry.twist(delta[0], delta[1])
-        if noise.radius_scale_error:  # the odometry's radius: (1 + e) x the true one
-            distance, rotation = distance * (1.0 + noise.radius_scale_error), rotation * (1.0 + noise.radius_scale_error)
-        if noise.track_error:  # the odometry's track: (1 + e) x the true one
-            rotation = rotation / (1.0 + noise.track_error)
-        if noise.turn_slip_per_rad_s and dt is not None and dt > 0:
-            rotation = rotation * (1.0 + noise.turn_slip_per_rad_s * abs(rotation) / dt)
-        if noise.accel_slip_per_m_s2 and dt is not None and dt > 0:
-            speed = distance / dt
-            # speeding up (|v| growing) over-counts, braking under-counts; the true speed's change
-            acceleration = (abs(speed) - abs(self._last_speed)) / dt
-            self._last_speed = speed
-            distance = distance * max(0.0, 1.0 + noise.accel_slip_per_m_s2 * acceleration)
-        x, y, yaw = self._odom_T_axle
-        heading = yaw + 0.5 * rotation
-        self._odom_T_axle = np.array([x + distance * np.cos(heading), y + distance * np.sin(heading),
                                       se2.wrap_angle(yaw + rotation)])
         return self.odom_T_base

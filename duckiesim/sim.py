@@ -210,7 +210,7 @@ class Simulation:
         if not count:
             return ""
         robot, obstacle = self._robot_geom, self._obstacle_geom
-        for first, second in self.data.contact.geom[:count].tolist():  # a few contacts: floats, not arrays
+        for first, second in self.data.contact.geom[:count].tolist():  # a few contacts: ints, not arrays
             other = second if robot[first] and obstacle[second] else first if robot[second] and obstacle[first] else -1
             if other >= 0:
                 return mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom {other}"
