@@ -179,6 +179,19 @@ def intel_data() -> tuple[Path, Path] | None:
     return None
 
 
+def intel_reference_map(found: tuple[Path, Path], folder: Path) -> tuple[Path, float]:
+    """The Intel lab's map from GMapping's poses (``intel_data``'s log and reference), written as
+    ``folder``/intel.{pgm,yaml}: (its prefix, the wall seconds it took)."""
+    from duckiesim.logmap import LogMapOptions, build_log_map, log_mapping_defaults
+
+    prefix = folder / "intel"
+    mapped = build_log_map(LogMapOptions(source=str(found[0]), poses=str(found[1])), log_mapping_defaults(), prefix,
+                           progress=False)
+    if mapped["interrupted"]:
+        raise KeyboardInterrupt
+    return prefix, mapped["wall_seconds"]
+
+
 def _ratio(numerator, denominator) -> float | None:
     return None if numerator is None or not denominator else numerator / denominator
 
@@ -194,7 +207,6 @@ def bench_replay(quick: bool, simulated: dict) -> dict:
     import tempfile
 
     from duckiesim.config import RunConfig
-    from duckiesim.logmap import LogMapOptions, build_log_map, log_mapping_defaults
     from duckiesim.replay import ReplayOptions, execute_replay, prepare_replay, summarize_replay
 
     found = intel_data()
@@ -204,12 +216,7 @@ def bench_replay(quick: bool, simulated: dict) -> dict:
     first_scans = REPLAY_QUICK_SCANS if quick else None
     figures = {}
     with tempfile.TemporaryDirectory(prefix="duckiesim-bench-") as folder:
-        prefix = Path(folder) / "intel"
-        mapped = build_log_map(LogMapOptions(source=log_path, poses=reference_path), log_mapping_defaults(), prefix,
-                               progress=False)
-        if mapped["interrupted"]:
-            raise KeyboardInterrupt
-        figures["replay_intel_map_wall_seconds"] = mapped["wall_seconds"]
+        prefix, figures["replay_intel_map_wall_seconds"] = intel_reference_map(found, Path(folder))
         for name in BENCH_LOCALIZERS:
             setup = prepare_replay(RunConfig(localizer=name, map=str(prefix.with_suffix(".yaml"))),
                                    ReplayOptions(source=log_path, reference=reference_path, first_scans=first_scans))
@@ -504,7 +511,6 @@ def bench_building(quick: bool) -> dict:
     import tempfile
 
     from duckiesim.config import RunConfig
-    from duckiesim.logmap import LogMapOptions, build_log_map, log_mapping_defaults
     from duckiesim.runner import execute, prepare
 
     found = intel_data()
@@ -513,12 +519,7 @@ def bench_building(quick: bool) -> dict:
     duration = 10.0 if quick else 60.0
     figures = {}
     with tempfile.TemporaryDirectory(prefix="duckiesim-bench-") as folder:
-        prefix = Path(folder) / "intel"
-        mapped = build_log_map(LogMapOptions(source=str(found[0]), poses=str(found[1])), log_mapping_defaults(),
-                               prefix, progress=False)
-        if mapped["interrupted"]:
-            raise KeyboardInterrupt
-        world = str(prefix.with_suffix(".yaml"))
+        world = str(intel_reference_map(found, Path(folder))[0].with_suffix(".yaml"))
         for name in ("none", "ekf-icp"):
             setup = prepare(RunConfig(world=world, trajectory="explore", duration=duration, localizer=name))
             figures["building_intel_geoms"] = int(setup.simulation.model.ngeom)

@@ -409,19 +409,9 @@ class ScanToMapRegistration:
         laser = points_laser.T  # (2, N): a copy only if the points are not stored that way already
         if not laser.flags.c_contiguous:
             laser = np.ascontiguousarray(laser)
-        if USE_KERNEL:
-            return self._register_compiled(laser, guess, guess_cov)
-        x, y = laser
-        range2 = x * x  # (non-finite points give inf or NaN here, which the test below drops)
-        range2 += y * y
-        valid = range2 > 1e-12
-        valid &= np.isfinite(range2)  # (NaN compares False above; inf does not)
-        count = int(np.count_nonzero(valid))
+        valid, count, laser, range_scale, mean_range = self._valid_points(laser)
         if count < config.min_points:
             return self._failed(f"only {count} valid points (< {config.min_points})", guess, len(valid))
-        all_valid = count == len(valid)
-        if not all_valid:
-            laser = np.ascontiguousarray(laser[:, valid])
         points = laser.T  # (n, 2) valid points
         # 2. kiss-icp point-to-point alignment: coarse only when the guess is uncertain, then fine
         pose = guess
@@ -434,44 +424,35 @@ class ScanToMapRegistration:
             pose = self._align(points, pose, self._fine_map, config.fine_scan_voxel_m,
                                config.fine_max_correspondence_m, config.fine_kernel_m2)
         # 3. point-to-line Gauss-Newton refinement against the map's local lines
-        beam_range = np.sqrt(range2 if all_valid else range2[valid])
         if used_coarse or used_fine:
             gate, expected_error = config.refine_initial_gate_m, np.inf
         else:
-            expected_error = self._expected_error(beam_range, guess_cov)
+            expected_error = self._expected_error(mean_range, guess_cov)
             gate = min(max(expected_error, config.inlier_gate_m), config.refine_initial_gate_m)
-        fit = self._refine(laser, self._sigma_range2 / (range2 if all_valid else range2[valid]), pose, gate,
-                           expected_error)
+        fit = self._refine(laser, range_scale, pose, gate, expected_error)
         # 4-5. judge it, and give the covariance and information of the geometry and noise
         return self._judge(fit, guess, valid, count, used_coarse, used_fine)
 
-    def _register_compiled(self, laser, guess, guess_cov) -> RegistrationResult:
-        """``register`` from step 1 on, the valid points, their ranges' sum and their range
-        variances taken in one compiled pass (registration_kernel.valid_points)."""
-        config = self.config
+    def _valid_points(self, laser):
+        """Of the (2, N) points: which are valid, how many, the valid ones (2, n), their range
+        variance over the squared range, and their mean range (one compiled pass, or numpy)."""
         total = laser.shape[1]
-        valid, compact, range_scale = np.empty(total, dtype=bool), np.empty((2, total)), np.empty(total)
-        count, range_sum = registration_kernel.valid_points(laser, self._sigma_range2, valid, compact, range_scale)
-        if count < config.min_points:
-            return self._failed(f"only {count} valid points (< {config.min_points})", guess, total)
+        if USE_KERNEL:
+            valid, compact, range_scale = np.empty(total, dtype=bool), np.empty((2, total)), np.empty(total)
+            count, range_sum = registration_kernel.valid_points(laser, self._sigma_range2, valid, compact, range_scale)
+            if count < total:
+                compact, range_scale = np.ascontiguousarray(compact[:, :count]), range_scale[:count]
+            return valid, count, compact, range_scale, range_sum / max(count, 1)
+        x, y = laser
+        range2 = x * x  # (non-finite points give inf or NaN here, which the test below drops)
+        range2 += y * y
+        valid = range2 > 1e-12
+        valid &= np.isfinite(range2)  # (NaN compares False above; inf does not)
+        count = int(np.count_nonzero(valid))
         if count < total:
-            compact, range_scale = np.ascontiguousarray(compact[:, :count]), range_scale[:count]
-        pose = guess
-        used_coarse = self._needs_coarse(guess_cov)
-        if used_coarse:
-            pose = self._align(compact.T, pose, self._coarse_map, config.coarse_scan_voxel_m,
-                               config.coarse_max_correspondence_m, config.coarse_kernel_m2)
-        used_fine = config.fine_stage == "always" or (config.fine_stage == "after-coarse" and used_coarse)
-        if used_fine:
-            pose = self._align(compact.T, pose, self._fine_map, config.fine_scan_voxel_m,
-                               config.fine_max_correspondence_m, config.fine_kernel_m2)
-        if used_coarse or used_fine:
-            gate, expected_error = config.refine_initial_gate_m, np.inf
-        else:
-            expected_error = self._expected_error_of_mean_range(range_sum / count, guess_cov)
-            gate = min(max(expected_error, config.inlier_gate_m), config.refine_initial_gate_m)
-        fit = self._refine(compact, range_scale, pose, gate, expected_error)
-        return self._judge(fit, guess, valid, count, used_coarse, used_fine)
+            laser, range2 = np.ascontiguousarray(laser[:, valid]), range2[valid]
+        mean_range = float(np.sqrt(range2).sum()) / max(count, 1)
+        return valid, count, laser, self._sigma_range2 / range2, mean_range
 
     # ------------------------------------------------------------------------------------------
     def _needs_coarse(self, guess_cov) -> bool:
@@ -486,13 +467,8 @@ class ScanToMapRegistration:
                     or yaw_std > self.config.coarse_trigger_yaw_stddev_rad)
 
     @staticmethod
-    def _expected_error(beam_range, guess_cov) -> float:
+    def _expected_error(mean_range: float, guess_cov) -> float:
         """How far (3 sigma) a typical scan point may land from its true place, given the guess."""
-        return ScanToMapRegistration._expected_error_of_mean_range(float(beam_range.sum()) / len(beam_range),
-                                                                   guess_cov)
-
-    @staticmethod
-    def _expected_error_of_mean_range(mean_range: float, guess_cov) -> float:
         cov = np.asarray(guess_cov, dtype=float)
         position_std = math.sqrt(_largest_eigenvalue_2x2(cov))
         return float(3.0 * (position_std + math.sqrt(max(float(cov[2, 2]), 0.0)) * mean_range))
@@ -696,8 +672,8 @@ class ScanToMapRegistration:
             num, inliers, squares = fit.stats
         else:
             num, inliers = int(np.count_nonzero(fit.use)), int(np.count_nonzero(fit.inlier))
-            used_residual = fit.residual[fit.use] if num else None
-            squares = float(used_residual @ used_residual) if num else 0.0
+            used_residual = fit.residual[fit.use]
+            squares = float(used_residual @ used_residual)
         if num_valid == len(valid):
             inlier_mask = fit.inlier
         else:

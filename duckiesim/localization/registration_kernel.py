@@ -26,6 +26,7 @@ __all__ = ["AVAILABLE", "valid_points", "refine", "covariance", "warm_up", "FLOA
 JACOBIANS = slice(0, 6)  # J (0-2) and the tangent's (3-5): the normal and tangent gathered, the yaw rows filled
 RESIDUAL, RANGE_VARIANCE, SIGMA2, MOVED = 11, 12, 13, 14  # (rows 6-10 unused)  # MOVED: the residuals a short step moves to
 WEIGHTED = slice(15, 18)  # J / sigma^2 where used, else 0
+_W0 = WEIGHTED.start
 FLOAT_ROWS = 18
 MATCHED, IS_LINE, STEEP, INLIER, USE = range(5)
 FLAG_ROWS = 5
@@ -34,6 +35,14 @@ SETTINGS = ("inlier_gate_m", "refine_max_iterations", "residual_gate_m", "refine
             "refine_relinearize_m", "refine_convergence_sigmas", "refine_convergence_m", "yaw_lever_m",
             "residual_gate2", "min_incidence_variance", "max_constrained_information_floor",
             "min_relative_information", "min_information_over_normal_noise")
+
+
+@_jit
+def _store_symmetric(out, s00, s01, s02, s11, s12, s22):
+    """A symmetric 3x3 from its upper triangle."""
+    out[0, 0], out[0, 1], out[0, 2] = s00, s01, s02
+    out[1, 0], out[1, 1], out[1, 2] = s01, s11, s12
+    out[2, 0], out[2, 1], out[2, 2] = s02, s12, s22
 
 
 @_jit
@@ -118,12 +127,12 @@ def _weigh(count, floats, flags, residual_row, residual_gate, residual_gate2, li
         flags[INLIER, i] = inside
         flags[USE, i] = used
         if not used:
-            floats[15, i] = floats[16, i] = floats[17, i] = 0.0
+            floats[_W0, i] = floats[_W0 + 1, i] = floats[_W0 + 2, i] = 0.0
             continue
         weight = 1.0 / floats[SIGMA2, i]
         j0, j1, j2, t0, t1, t2 = floats[0, i], floats[1, i], floats[2, i], floats[3, i], floats[4, i], floats[5, i]
         w0, w1, w2 = j0 * weight, j1 * weight, j2 * weight
-        floats[15, i], floats[16, i], floats[17, i] = w0, w1, w2
+        floats[_W0, i], floats[_W0 + 1, i], floats[_W0 + 2, i] = w0, w1, w2
         g0 += w0 * residual
         g1 += w1 * residual
         g2 += w2 * residual
@@ -141,12 +150,8 @@ def _weigh(count, floats, flags, residual_row, residual_gate, residual_gate2, li
         f12 += u1 * t2
         f22 += u2 * t2
     information, fake = small[0], small[1]
-    information[0, 0], information[0, 1], information[0, 2] = i00, i01, i02
-    information[1, 0], information[1, 1], information[1, 2] = i01, i11, i12
-    information[2, 0], information[2, 1], information[2, 2] = i02, i12, i22
-    fake[0, 0], fake[0, 1], fake[0, 2] = f00, f01, f02
-    fake[1, 0], fake[1, 1], fake[1, 2] = f01, f11, f12
-    fake[2, 0], fake[2, 1], fake[2, 2] = f02, f12, f22
+    _store_symmetric(information, i00, i01, i02, i11, i12, i22)
+    _store_symmetric(fake, f00, f01, f02, f11, f12, f22)
     vectors[0, 0], vectors[0, 1], vectors[0, 2] = g0, g1, g2
     values, eigenvectors = np.linalg.eigh(information)
     floor = max(limits[0], limits[1] * max(values[2], 0.0))
@@ -296,20 +301,15 @@ def covariance(weighted, range_variance, normal, index, map_variance, parts, key
     a, e = full[0, 0], full[1, 1]
     xy, xyaw = 0.5 * (full[0, 1] + full[1, 0]), 0.5 * (full[0, 2] + full[2, 0]) * scale
     yyaw, yaw = 0.5 * (full[1, 2] + full[2, 1]) * scale, full[2, 2] * scale * scale
-    cov = result[0]
-    cov[0, 0], cov[0, 1], cov[0, 2] = a, xy, xyaw
-    cov[1, 0], cov[1, 1], cov[1, 2] = xy, e, yyaw
-    cov[2, 0], cov[2, 1], cov[2, 2] = xyaw, yyaw, yaw
+    _store_symmetric(result[0], a, xy, xyaw, e, yyaw, yaw)
     # its inverse by the adjugate (registration._inverse_spd3)
     b, c, d, f = xy, xyaw, e, yyaw
     co_a, co_b, co_c = d * yaw - f * f, c * f - b * yaw, b * f - c * d
     determinant = a * co_a + b * co_b + c * co_c
     if not (determinant > 0.0 and math.isfinite(determinant)):
         return False
-    info = result[1]
-    info[0, 0], info[0, 1], info[0, 2] = co_a / determinant, co_b / determinant, co_c / determinant
-    info[1, 0], info[1, 1], info[1, 2] = co_b / determinant, (a * yaw - c * c) / determinant, (b * c - a * f) / determinant
-    info[2, 0], info[2, 1], info[2, 2] = co_c / determinant, (b * c - a * f) / determinant, (a * d - b * b) / determinant
+    _store_symmetric(result[1], co_a / determinant, co_b / determinant, co_c / determinant,
+                     (a * yaw - c * c) / determinant, (b * c - a * f) / determinant, (a * d - b * b) / determinant)
     return True
 
 
@@ -353,9 +353,7 @@ def _meat(weighted, range_variance, normal, index, with_map, parts, keys, key_we
                 buffer[base] += part[3 * h] * weight
                 buffer[base + 1] += part[3 * h + 1] * weight
                 buffer[base + 2] += part[3 * h + 2] * weight
-    noise_meat[0, 0], noise_meat[0, 1], noise_meat[0, 2] = n00, n01, n02
-    noise_meat[1, 0], noise_meat[1, 1], noise_meat[1, 2] = n01, n11, n12
-    noise_meat[2, 0], noise_meat[2, 1], noise_meat[2, 2] = n02, n12, n22
+    _store_symmetric(noise_meat, n00, n01, n02, n11, n12, n22)
     m00 = m01 = m02 = m11 = m12 = m22 = 0.0
     for j in range(count):
         row = touched_rows[j]
@@ -369,9 +367,7 @@ def _meat(weighted, range_variance, normal, index, with_map, parts, keys, key_we
         m22 += c * c
         buffer[base] = buffer[base + 1] = buffer[base + 2] = 0.0
         touched[row] = False
-    map_meat[0, 0], map_meat[0, 1], map_meat[0, 2] = m00, m01, m02
-    map_meat[1, 0], map_meat[1, 1], map_meat[1, 2] = m01, m11, m12
-    map_meat[2, 0], map_meat[2, 1], map_meat[2, 2] = m02, m12, m22
+    _store_symmetric(map_meat, m00, m01, m02, m11, m12, m22)
 
 
 _warm = False
