@@ -19,12 +19,14 @@ import mujoco
 import numpy as np
 
 from duckiesim import laser_effects, laser_kernel
+from duckiesim.ray_culling import RayCulling
 from duckiesim.laser_effects import IDEAL, LaserEffects
 from duckiesim.scan import LaserSpec
 from duckiesim.world import ROBOT_GEOM_GROUP
 
 NOISE_BLOCK = 64
 USE_KERNEL = laser_kernel.AVAILABLE  # (tests switch it off to check the two agree)
+USE_CULLING = True  # cast against the static geoms a beam can reach only (ray_culling; the same scans)
 TRANSPARENT_GEOM_GROUP = 4  # geoms a material makes transparent: masked out of the pass-through cast
 
 
@@ -33,7 +35,9 @@ class Lidar:
 
     def __init__(self, model: mujoco.MjModel, spec: LaserSpec, rng: np.random.Generator,
                  effects: LaserEffects = IDEAL, steps_per_scan: int = 1, root_body: int = -1,
-                 base_T_laser_3d: np.ndarray | None = None):
+                 base_T_laser_3d: np.ndarray | None = None, data: mujoco.MjData | None = None):
+        """``data``: the world's state after ``mj_forward``, where its static geoms stand (for
+        ``ray_culling``; without it every cast tests every geom)."""
         self.model = model
         self.spec = spec
         self.rng = rng
@@ -41,6 +45,12 @@ class Lidar:
         self.scheduled = effects.active  # cast by the schedule below, not by ``scan``
         if self.scheduled:
             self._schedule = _Schedule(model, spec, effects, steps_per_scan, root_body, base_T_laser_3d, rng)
+        self.culling = None
+        if USE_CULLING and data is not None:
+            opaque = ~self._schedule.surfaces.transparent[:-1] if self.scheduled else None
+            self.culling = RayCulling.of(model, data, ROBOT_GEOM_GROUP, opaque=opaque)
+        if self.scheduled:
+            self._schedule.culling = self.culling
         angles = spec.angles
         self._directions_laser = np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
         self._geomgroup = np.ones(6, dtype=np.uint8)
@@ -72,8 +82,14 @@ class Lidar:
         rotation = world_T_laser[:3, :3]
         np.matmul(self._directions_laser, rotation.T, out=self._vec.reshape(-1, 3))
         np.copyto(self._origin, world_T_laser[:3, 3])
-        mujoco.mj_multiRay(self.model, data, self._origin, self._vec, self._geomgroup, True, -1,
-                           self._geomid, self._dist, None, self.spec.samples, self.spec.range_max)
+        if self.culling is not None:
+            self.culling.cull(self._origin, self._vec.reshape(-1, 3), self.spec.range_max)
+        try:
+            mujoco.mj_multiRay(self.model, data, self._origin, self._vec, self._geomgroup, True, -1,
+                               self._geomid, self._dist, None, self.spec.samples, self.spec.range_max)
+        finally:
+            if self.culling is not None:
+                self.culling.restore()
         return self._dist
 
     def scan(self, data: mujoco.MjData, world_T_laser: np.ndarray) -> np.ndarray:
@@ -160,6 +176,7 @@ class _Schedule:
         self.through_glass = self.geomgroup.copy()
         self.through_glass[TRANSPARENT_GEOM_GROUP] = 0
         self.pending: dict[int, tuple] = {}
+        self.culling = None  # the Lidar's RayCulling, set after construction
         self.started = False
         self._local = np.zeros((spec.samples, 3))
         if not self.jitter:
@@ -219,12 +236,20 @@ class _Schedule:
         geomid = np.empty(samples, dtype=np.int32)
         dist = np.empty(samples)
         normal = np.empty((samples, 3))
-        mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.geomgroup, True, -1, geomid, dist,
-                           normal.reshape(-1), samples, spec.range_max)
-        if self.glass and self.surfaces.transparent[geomid].any():
-            through = (np.empty(samples, dtype=np.int32), np.empty(samples), np.empty((samples, 3)))
-            mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.through_glass, True, -1,
-                               through[0], through[1], through[2].reshape(-1), samples, spec.range_max)
+        if self.culling is not None:  # both casts: the walk goes on through glass
+            self.culling.cull(self._origin, vec, spec.range_max)
+        try:
+            mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.geomgroup, True, -1, geomid,
+                               dist, normal.reshape(-1), samples, spec.range_max)
+            through = None
+            if self.glass and self.surfaces.transparent[geomid].any():
+                through = (np.empty(samples, dtype=np.int32), np.empty(samples), np.empty((samples, 3)))
+                mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.through_glass, True, -1,
+                                   through[0], through[1], through[2].reshape(-1), samples, spec.range_max)
+        finally:
+            if self.culling is not None:
+                self.culling.restore()
+        if through is not None:
             reflects = self.rng.random(samples)  # drawn only when glass is in sight
             on_glass = self.surfaces.transparent[geomid]
             specular = np.abs(np.einsum("ij,ij->i", normal, vec)) > np.cos(np.radians(laser_effects.SPECULAR_DEG))

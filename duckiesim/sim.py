@@ -57,7 +57,7 @@ class Simulation:
         self.rng = rng  # the run's one generator: sensors, encoders and scripted events draw from it
         self._root_body = world.body_id(robot.root_link)
         self.lidar = Lidar(self.model, robot.laser, rng, laser_effects, self.steps_per_scan, self._root_body,
-                           robot.base_T_laser_3d)
+                           robot.base_T_laser_3d, data=self.data)
         self.odometry = WheelOdometry(self.geometry, config.encoders, rng)
         root_joint = world.joint_id("root")
         self._root_qpos = self.model.jnt_qposadr[root_joint]

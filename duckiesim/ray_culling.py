@@ -1,0 +1,311 @@
+"""Which static geoms a scan's beams can hit, so that ``mj_multiRay`` tests only those.
+
+``mj_multiRay`` prepares every geom within its cutoff (bounding angles from eight box corners)
+and tests each beam against every geom whose angles it falls in, occluded or not: in a building
+whose walls are all within the laser's 30 m, most of a scan's cost is walls behind walls (the
+Intel lab map as a world, 3,583 geoms: about 1 ms a scan against 0.2 ms with the walls the beams
+hit only). Before each cast, each beam walks a 2D grid of the static geoms' footprints (exact
+cell traversal, jumping through empty space by a distance field) and collects the geoms whose
+footprint, grown by one cell, touches a cell it crosses, until it enters a cell lying wholly inside
+a vertical box at a height the beam is at there: the beam hits that box, or something nearer,
+there at the latest. Only the geoms collected keep their group for the cast; the other static
+geoms are put in a group the cast excludes (the robot's own), and given their groups back after it.
+
+A geom a beam can hit is never culled: the beam reaches it through the cells walked (its footprint
+contains the hit's projection; the one-cell growth absorbs rounding at cell boundaries), and the
+walk runs past the cutoff by the largest geom's bounding radius (``mj_multiRay`` reports hits
+beyond its cutoff on a geom that reaches within it). So the cast's distances, geoms and normals are
+those of the full cast: ``tests/test_ray_culling.py`` holds them equal, bit for bit, on the
+Intel map world and on synthetic buildings at random poses, tilted and level.
+
+Moving geoms (mocap bodies, jointed bodies: people, doors, the robot) are never culled, nor
+planes (``mj_multiRay`` takes planes whatever their group). Needs numba (``compiled``): without
+it scans take the full cast.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+from scipy import ndimage
+
+from duckiesim import compiled
+
+MIN_STATIC_GEOMS = 200  # below this a full cast is as cheap (the default world: 18 geoms)
+DEFAULT_RESOLUTION_M = 0.05  # the grid of an MJCF world (a map world's is its map's)
+MAX_GRID_CELLS = 16_000_000  # 4,000 x 4,000: a grid larger than this is not built (full casts)
+JUMP_MIN_CELLS = 1.0  # a jump restarts the traversal: shorter ones cost more than the steps they save
+VERTICAL_COS = 1.0 - 1e-9  # a box whose z axis is this close to world z has a vertical footprint
+
+
+class RayCulling:
+    """The static geoms of a compiled world on a 2D grid (``frame`` = (x, y, yaw, resolution) of
+    the grid's corner in the world; a map world's is its map's, so its walls fill whole cells)."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, frame, cullable: np.ndarray,
+                 opaque: np.ndarray, hidden_group: int):
+        ox, oy, yaw, resolution = (float(value) for value in frame)
+        self.origin = np.array([ox, oy])
+        self.cos_yaw, self.sin_yaw = math.cos(yaw), math.sin(yaw)
+        self.inv_resolution = 1.0 / resolution
+        self.cullable = np.flatnonzero(cullable).astype(np.int32)
+        self.hidden_group = int(hidden_group)
+        self.groups = model.geom_group  # a view of the model's array: written in place
+        self.saved = np.zeros(len(self.cullable), dtype=np.int32)
+        self.seen = np.zeros(model.ngeom, dtype=np.int32)
+        self.stamp = 0
+        footprints, solid, z_range = _footprints(model, data, self.cullable, opaque, self.origin, yaw, resolution)
+        low = np.floor(footprints[:, :2].min(axis=0)).astype(int) - 2
+        high = np.ceil(footprints[:, 2:].max(axis=0)).astype(int) + 2
+        self.offset = low.astype(float)  # cell (0, 0) of the arrays is grid cell ``low``
+        width, height = (high - low).tolist()
+        if width * height > MAX_GRID_CELLS:
+            raise ValueError(f"{width} x {height} cells")
+        self.width, self.height = width, height
+        footprints = footprints - np.tile(self.offset, 2)
+        cells_of, geoms_of = _cells_of_footprints(footprints, width, height)
+        entries = self.cullable[geoms_of]
+        # a cell wholly inside an upright opaque box lists -(box number + 1) first: where a beam
+        # at the box's height stops (one array walked per cell, not three: the walk is memory-bound)
+        boxes = np.flatnonzero(solid)
+        inner = np.column_stack([np.ceil(footprints[boxes, :2] - 1e-6), np.floor(footprints[boxes, 2:] + 1e-6)])
+        filled = np.all(inner[:, 2:] > inner[:, :2], axis=1)
+        boxes, inner = boxes[filled], inner[filled]
+        solid_cells, solid_of = _cells_of_footprints(inner, width, height)
+        self.solid_z = np.vstack([z_range[boxes], np.zeros((1, 2))])
+        cells_of = np.concatenate([cells_of, solid_cells])
+        entries = np.concatenate([entries, -(solid_of + 1)])
+        order = np.lexsort((entries, cells_of))  # negative (solid) entries first in each cell
+        cells_of, entries = cells_of[order], entries[order]
+        solid_first = np.ones(len(cells_of), dtype=bool)
+        solid_first[1:] = (cells_of[1:] != cells_of[:-1]) | (entries[1:] >= 0)
+        keep = (entries >= 0) | solid_first  # one solid marker a cell
+        cells_of, entries = cells_of[keep], entries[keep]
+        self.cell_start = np.searchsorted(cells_of, np.arange(width * height + 1)).astype(np.int32)
+        self.cell_entries = entries.astype(np.int32)
+        occupied = (np.diff(self.cell_start) > 0).reshape(height, width)
+        # cells a beam may cross in a straight line from anywhere in the cell without touching an
+        # occupied cell: the distance between centres less a diagonal (both cells' half diagonals)
+        clearance = ndimage.distance_transform_edt(~occupied) - math.sqrt(2.0) - 1e-6
+        self.clearance = np.where(clearance >= JUMP_MIN_CELLS, np.minimum(clearance, 255), 0).astype(np.uint8)
+        reach = float(model.geom_rbound[self.cullable].max()) if len(self.cullable) else 0.0
+        self.walk_beyond_m = 2.0 * reach + 2.0 * resolution
+        self.last_candidates = 0
+
+    @classmethod
+    def of(cls, model: mujoco.MjModel, data: mujoco.MjData, hidden_group: int, frame=None, opaque=None,
+           minimum_geoms: int = MIN_STATIC_GEOMS):
+        """The culling of a world's static geoms, or None where a full cast is as good: too few
+        of them (below ``minimum_geoms``), no numba, or a grid too large. ``hidden_group``: a group every cast excludes (the
+        robot's), where culled geoms wait; ``opaque``: (ngeom,) bool, False for geoms a beam may
+        pass through."""
+        if not compiled.AVAILABLE:
+            return None
+        cullable = static_geoms(model) & (model.geom_group != hidden_group)
+        if cullable.sum() < minimum_geoms:
+            return None
+        opaque = np.ones(model.ngeom, dtype=bool) if opaque is None else np.asarray(opaque, dtype=bool)
+        try:
+            return cls(model, data, frame if frame is not None else lattice(model, data, cullable & opaque),
+                       cullable, opaque, hidden_group)
+        except ValueError:
+            return None
+
+    def cull(self, origin: np.ndarray, directions: np.ndarray, cutoff: float) -> None:
+        """Hide the static geoms no beam (``directions``: (N, 3) unit, world) from ``origin`` can
+        hit within the cutoff; ``restore`` undoes it."""
+        self.stamp += 1
+        if self.stamp == np.iinfo(np.int32).max:
+            self.seen[:] = 0
+            self.stamp = 1
+        u0 = (self.cos_yaw * (origin[0] - self.origin[0]) + self.sin_yaw * (origin[1] - self.origin[1])) \
+            * self.inv_resolution - self.offset[0]
+        v0 = (-self.sin_yaw * (origin[0] - self.origin[0]) + self.cos_yaw * (origin[1] - self.origin[1])) \
+            * self.inv_resolution - self.offset[1]
+        self.last_candidates = _cull(
+            u0, v0, float(origin[2]), directions, self.cos_yaw, self.sin_yaw, self.inv_resolution, cutoff,
+            cutoff + self.walk_beyond_m, self.width, self.height, self.clearance.reshape(-1),
+            self.solid_z, self.cell_start, self.cell_entries, self.seen, self.stamp, self.groups,
+            self.cullable, self.saved, self.hidden_group)
+
+    def restore(self) -> None:
+        _restore(self.groups, self.cullable, self.saved)
+
+
+def lattice(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray):
+    """The grid (x, y, yaw, resolution) the upright boxes among ``geoms`` are laid on: their most
+    common yaw (modulo 90 degrees), their narrowest side, a corner of one of them. A map world's
+    boxes are its map's cells merged, so this is its map's grid and every wall fills whole cells;
+    boxes off the grid only take fewer stops. Without boxes: the world's axes, DEFAULT_RESOLUTION_M."""
+    boxes = np.flatnonzero(geoms & (model.geom_type == mujoco.mjtGeom.mjGEOM_BOX))
+    rotations = data.geom_xmat[boxes].reshape(-1, 3, 3)
+    upright = rotations[:, 2, 2] >= VERTICAL_COS
+    boxes, rotations = boxes[upright], rotations[upright]
+    if len(boxes) == 0:
+        return 0.0, 0.0, 0.0, DEFAULT_RESOLUTION_M
+    yaws = np.mod(np.arctan2(rotations[:, 1, 0], rotations[:, 0, 0]), math.pi / 2)
+    yaws[yaws > math.pi / 2 - 1e-9] = 0.0
+    values, counts = np.unique(np.round(yaws, 9), return_counts=True)
+    yaw = float(values[np.argmax(counts)])
+    aligned = boxes[np.abs(yaws - yaw) < 1e-9]
+    resolution = float(2.0 * model.geom_size[aligned, :2].min())
+    extent = np.ptp(data.geom_xpos[aligned, :2], axis=0).max() + 2.0 * float(model.geom_rbound[aligned].max())
+    resolution = max(resolution, extent / math.sqrt(MAX_GRID_CELLS) * 1.01, 1e-4)
+    first = aligned[0]
+    cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
+    centre = data.geom_xpos[first, :2]
+    # the first box's corner with the least grid coordinates, in the world
+    half = np.abs(np.array([[cos_yaw, sin_yaw], [-sin_yaw, cos_yaw]]) @ data.geom_xmat[first].reshape(3, 3)[:2, :2]
+                  ) @ model.geom_size[first, :2]
+    corner = centre + np.array([[cos_yaw, -sin_yaw], [sin_yaw, cos_yaw]]) @ -half
+    return float(corner[0]), float(corner[1]), yaw, resolution
+
+
+def static_geoms(model: mujoco.MjModel) -> np.ndarray:
+    """(ngeom,) bool: geoms that never move (the world body's and static bodies'), not planes."""
+    body = model.geom_bodyid
+    static = (model.body_weldid[body] == 0) & (model.body_mocapid[body] < 0)
+    return static & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE) & (model.geom_type != mujoco.mjtGeom.mjGEOM_HFIELD)
+
+
+def _footprints(model, data, geoms, opaque, origin, yaw, resolution):
+    """Each geom's footprint in grid cells (K, 4: u_min, v_min, u_max, v_max; the bounding box of
+    its AABB's corners, exact for a box along the grid's axes) and which of them are opaque boxes
+    standing upright along the grid's axes (K,) bool, with their z ranges (K, 2)."""
+    cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
+    grid_R_world = np.array([[cos_yaw, sin_yaw], [-sin_yaw, cos_yaw]])
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    rotations = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    local = model.geom_aabb[geoms, None, :3] + signs[None] * model.geom_aabb[geoms, None, 3:]
+    corners = np.einsum("kij,kcj->kci", rotations, local) + data.geom_xpos[geoms, None, :]
+    uv = (corners[:, :, :2] - origin) @ grid_R_world.T / resolution
+    footprints = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
+    turn = (np.arctan2(rotations[:, 1, 0], rotations[:, 0, 0]) - yaw) / (math.pi / 2)
+    solid = (opaque[geoms] & (model.geom_type[geoms] == mujoco.mjtGeom.mjGEOM_BOX)
+             & (rotations[:, 2, 2] >= VERTICAL_COS) & (np.abs(turn - np.round(turn)) <= 1e-9))
+    z = data.geom_xpos[geoms, 2]
+    z_range = np.column_stack([z - model.geom_size[geoms, 2], z + model.geom_size[geoms, 2]])
+    return footprints, solid, z_range
+
+
+def _cells_of_footprints(footprints, width, height):
+    """(cell index, footprint index) of every cell each footprint overlaps (edges on a cell
+    boundary, to rounding, do not take the cell beyond: the walk takes both cells there)."""
+    lo = np.floor(footprints[:, :2] + 1e-9).astype(np.int64)
+    hi = np.maximum(np.ceil(footprints[:, 2:] - 1e-9).astype(np.int64) - 1, lo)
+    lo, hi = np.clip(lo, 0, [width - 1, height - 1]), np.clip(hi, 0, [width - 1, height - 1])
+    counts = (hi[:, 0] - lo[:, 0] + 1) * (hi[:, 1] - lo[:, 1] + 1)
+    owner = np.repeat(np.arange(len(footprints)), counts)
+    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    span = (hi[:, 0] - lo[:, 0] + 1)[owner]
+    cols = lo[owner, 0] + within % span
+    rows = lo[owner, 1] + within // span
+    return rows * width + cols, owner
+
+
+@compiled.jit
+def _cull(u0, v0, z0, directions, cos_yaw, sin_yaw, inv_resolution, cutoff, t_limit, width, height, clearance,
+          solid_z, cell_start, cell_entries, seen, stamp, groups, cullable, saved, hidden_group):
+    """Walk each beam a sample a cell along its major axis (at the cells' middles), collecting the
+    sampled cells' geoms: a cell the beam crosses is within a cell of a sampled one, and the lists
+    hold the footprints grown by a cell. A minor coordinate within rounding of a cell boundary
+    samples both cells. Empty stretches are jumped by the clearance; the walk ends at a sample
+    inside a box at the beam's height there within the cutoff, or past t_limit, or off the grid."""
+    count = 0
+    # the cells around the laser's: it may stand on a boundary (a cast from a box's face hits it at 0)
+    home_col, home_row = int(math.floor(u0)), int(math.floor(v0))
+    for row in range(max(home_row - 1, 0), min(home_row + 2, height)):
+        for col in range(max(home_col - 1, 0), min(home_col + 2, width)):
+            cell = row * width + col
+            for k in range(cell_start[cell], cell_start[cell + 1]):
+                g = cell_entries[k]
+                if g >= 0 and seen[g] != stamp:
+                    seen[g] = stamp
+                    count += 1
+    for i in range(directions.shape[0]):
+        dx, dy, dz = directions[i, 0], directions[i, 1], directions[i, 2]
+        du = (cos_yaw * dx + sin_yaw * dy) * inv_resolution  # cells per metre along the beam
+        dv = (-sin_yaw * dx + cos_yaw * dy) * inv_resolution
+        speed = math.sqrt(du * du + dv * dv)
+        on_u = abs(du) >= abs(dv)
+        m0, n0, dm, dn = (u0, v0, du, dv) if on_u else (v0, u0, dv, du)
+        if abs(dm) < 1e-12:  # a vertical beam: the laser's own cells, taken above
+            continue
+        # the stretch of the beam over the grid (slab method)
+        t_in, t_out = 0.0, t_limit
+        for start, d, size in ((u0, du, width), (v0, dv, height)):
+            if abs(d) < 1e-12:
+                if start < 0.0 or start >= size:
+                    t_out = -1.0
+            else:
+                a, b = (0.0 - start) / d, (size - start) / d
+                if a > b:
+                    a, b = b, a
+                t_in, t_out = max(t_in, a), min(t_out, b)
+        if t_out < t_in:
+            continue
+        step = 1 if dm > 0 else -1
+        # cell index = major * major_stride + minor * minor_stride
+        major_stride, minor_stride = (1, width) if on_u else (width, 1)
+        major_size, minor_size = (width, height) if on_u else (height, width)
+        spacing = 1.0 / abs(dm)  # t across a column
+        columns_per_cell = abs(dm) / speed  # columns crossed per cell of travel along the beam
+        major = int(math.floor(m0 + t_in * dm))
+        t_mid = (major + 0.5 - m0) / dm
+        while t_mid - 0.5 * spacing <= t_out:
+            minor_mid = n0 + t_mid * dn
+            middle = int(math.floor(minor_mid))
+            if major < 0 or major >= major_size or middle < 0 or middle >= minor_size:  # the grid's edge
+                major += step
+                t_mid += spacing
+                continue
+            free = clearance[major * major_stride + middle * minor_stride]
+            if free > 0:  # nothing within ``free`` cells of this one: skip the columns in reach
+                skip = int(free * columns_per_cell)
+                major += step * (skip + 1)
+                t_mid += spacing * (skip + 1)
+                continue
+            # the rows the beam crosses in this column (within rounding of a boundary: both)
+            t_low = max(t_mid - 0.5 * spacing, 0.0)
+            t_high = min(t_mid + 0.5 * spacing, t_out)
+            n_low, n_high = n0 + t_low * dn, n0 + t_high * dn
+            if n_low > n_high:
+                n_low, n_high = n_high, n_low
+            z_low, z_high = z0 + t_low * dz, z0 + t_high * dz
+            stop = False
+            for minor in range(max(int(math.floor(n_low - 1e-6)), 0),
+                               min(int(math.floor(n_high + 1e-6)), minor_size - 1) + 1):
+                cell = major * major_stride + minor * minor_stride
+                for k in range(cell_start[cell], cell_start[cell + 1]):
+                    g = cell_entries[k]
+                    if g < 0:  # a box's inside: a beam through it at the box's height stops here
+                        # (within the cutoff: beyond it the cast may have dropped the box, not what is behind)
+                        through = n_high > minor + 1e-6 and n_low < minor + 1.0 - 1e-6 and t_low < t_high <= cutoff
+                        low, high = solid_z[-g - 1, 0], solid_z[-g - 1, 1]
+                        if through and low <= z_low <= high and low <= z_high <= high:
+                            stop = True
+                    elif seen[g] != stamp:
+                        seen[g] = stamp
+                        count += 1
+            if stop:
+                break
+            major += step
+            t_mid += spacing
+    for k in range(cullable.shape[0]):
+        g = cullable[k]
+        saved[k] = groups[g]
+        groups[g] = hidden_group
+    # the geoms collected get their own group back (``saved`` holds it, by position in cullable)
+    for k in range(cullable.shape[0]):
+        g = cullable[k]
+        if seen[g] == stamp:
+            groups[g] = saved[k]
+    return count
+
+
+@compiled.jit
+def _restore(groups, cullable, saved):
+    for k in range(cullable.shape[0]):
+        groups[cullable[k]] = saved[k]
