@@ -26,6 +26,7 @@ it scans take the full cast.
 from __future__ import annotations
 
 import math
+import time
 
 import mujoco
 import numpy as np
@@ -93,6 +94,8 @@ class RayCulling:
         reach = float(model.geom_rbound[self.cullable].max()) if len(self.cullable) else 0.0
         self.walk_beyond_m = 2.0 * reach + 2.0 * resolution
         self.last_candidates = 0
+        self.chooser: CastChooser | None = None  # None: always cull (tests, measurements)
+        self._culled, self._began = False, 0.0
 
     @classmethod
     def of(cls, model: mujoco.MjModel, data: mujoco.MjData, hidden_group: int, frame=None, opaque=None,
@@ -115,7 +118,12 @@ class RayCulling:
 
     def cull(self, origin: np.ndarray, directions: np.ndarray, cutoff: float) -> None:
         """Hide the static geoms no beam (``directions``: (N, 3) unit, world) from ``origin`` can
-        hit within the cutoff; ``restore`` undoes it."""
+        hit within the cutoff, unless ``chooser`` says the full cast is cheaper here; the cast
+        follows, then ``restore`` (which gives the groups back and times the cast)."""
+        self._began = time.perf_counter()
+        self._culled = self.chooser is None or self.chooser.cull_next()
+        if not self._culled:
+            return
         self.stamp += 1
         if self.stamp == np.iinfo(np.int32).max:
             self.seen[:] = 0
@@ -131,7 +139,45 @@ class RayCulling:
             self.cullable, self.saved, self.hidden_group)
 
     def restore(self) -> None:
-        _restore(self.groups, self.cullable, self.saved)
+        if self._culled:
+            _restore(self.groups, self.cullable, self.saved)
+        if self.chooser is not None:
+            self.chooser.record(self._culled, time.perf_counter() - self._began)
+
+
+class CastChooser:
+    """Culled or full, whichever has been cheaper here lately: both give the same scan, so the
+    choice changes the time, never a file. The walk costs about 0.2 us a beam; the full cast's
+    cost is the geoms in range, which changes as the robot moves through a building (the 2,800-box
+    building of ``laser_cost``, rooms on a 5 m grid: a full cast 207 us, culled 247; the Intel lab,
+    every wall within range: 655 against 430). The first casts alternate (the very first of each
+    way, cold, is not kept); then the median of each way's last ``KEPT`` casts decides, the other
+    way retried every ``RETRY_EVERY`` casts."""
+
+    FIRST = 10
+    RETRY_EVERY = 20
+    KEPT = 5
+
+    def __init__(self):
+        self.casts = 0
+        self.culled_casts = 0
+        self.recent = {True: [], False: []}
+
+    def cull_next(self) -> bool:
+        if self.casts < self.FIRST:
+            return self.casts % 2 == 0
+        cheaper = float(np.median(self.recent[True])) <= float(np.median(self.recent[False]))
+        return (not cheaper) if self.casts % self.RETRY_EVERY == 0 else cheaper
+
+    def record(self, culled: bool, seconds: float) -> None:
+        self.casts += 1
+        self.culled_casts += culled
+        if self.casts <= 2:  # each way's first cast: caches cold, a kernel loaded
+            return
+        recent = self.recent[culled]
+        recent.append(seconds)
+        if len(recent) > self.KEPT:
+            del recent[0]
 
 
 def lattice(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray):

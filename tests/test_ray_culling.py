@@ -252,3 +252,39 @@ def test_small_worlds_and_no_numba_take_the_full_cast(mybot, monkeypatch):
     assert ray_culling.RayCulling.of(world.model, data, ROBOT_GEOM_GROUP, minimum_geoms=1) is not None
     monkeypatch.setattr(compiled, "AVAILABLE", False)
     assert ray_culling.RayCulling.of(world.model, data, ROBOT_GEOM_GROUP, minimum_geoms=1) is None
+
+
+def test_the_chooser_takes_the_cheaper_cast_and_keeps_checking_the_other():
+    chooser = ray_culling.CastChooser()
+    cost = {True: 1.0, False: 3.0}  # culling three times cheaper, then the other way round
+    taken = []
+    for cast in range(400):
+        if cast == 200:
+            cost = {True: 3.0, False: 1.0}
+        culled = chooser.cull_next()
+        taken.append(culled)
+        chooser.record(culled, cost[culled])
+    first = taken[:chooser.FIRST]
+    assert first == [True, False] * (chooser.FIRST // 2)  # both ways measured first
+    settled, changed = np.array(taken[20:200]), np.array(taken[240:])
+    assert settled.mean() > 0.9 and changed.mean() < 0.1  # the cheaper way nearly always
+    assert 0 < (~settled).sum() and 0 < changed.sum()  # the other way still tried now and then
+    assert chooser.culled_casts == sum(taken)
+
+
+def test_a_lidar_in_a_building_chooses_and_scans_the_same(tmp_path, mybot, monkeypatch):
+    world = build_world(mybot, save_map(laser_cost.synthetic_building(500, seed=8), tmp_path / "b"))
+    data = mujoco.MjData(world.model)
+    mujoco.mj_forward(world.model, data)
+    root = world.body_id(mybot.root_link)
+    scans = {}
+    for culled in (True, False):
+        monkeypatch.setattr(lidar, "USE_CULLING", culled)
+        laser = lidar.Lidar(world.model, mybot.laser, np.random.default_rng(0), data=data, root_body=root,
+                            base_T_laser_3d=mybot.base_T_laser_3d)
+        world_T_laser = np.eye(4)
+        world_T_laser[:3, 3] = [*world.spawn_map_T_base[:2], 0.15]
+        scans[culled] = np.stack([laser.scan(data, world_T_laser) for _ in range(30)])
+        if culled:
+            assert laser.culling.chooser.casts == 30 and 4 <= laser.culling.chooser.culled_casts <= 30
+    np.testing.assert_array_equal(scans[True], scans[False])
