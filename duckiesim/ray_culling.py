@@ -37,6 +37,7 @@ from duckiesim import compiled
 MIN_STATIC_GEOMS = 200  # below this a full cast is as cheap (the default world: 18 geoms)
 DEFAULT_RESOLUTION_M = 0.05  # the grid of an MJCF world (a map world's is its map's)
 MAX_GRID_CELLS = 16_000_000  # 4,000 x 4,000: a grid larger than this is not built (full casts)
+WEDGE_BEAMS = 8  # neighbouring beams walked as one wedge while none of them meets a wall
 JUMP_MIN_CELLS = 1.0  # a jump restarts the traversal: shorter ones cost more than the steps they save
 VERTICAL_COS = 1.0 - 1e-9  # a box whose z axis is this close to world z has a vertical footprint
 
@@ -136,7 +137,7 @@ class RayCulling:
             u0, v0, float(origin[2]), directions, self.cos_yaw, self.sin_yaw, self.inv_resolution, cutoff,
             cutoff + self.walk_beyond_m, self.width, self.height, self.clearance.reshape(-1),
             self.solid_z, self.cell_start, self.cell_entries, self.seen, self.stamp, self.groups,
-            self.cullable, self.saved, self.hidden_group)
+            self.cullable, self.saved, self.hidden_group, WEDGE_BEAMS)
 
     def restore(self) -> None:
         if self._culled:
@@ -152,10 +153,12 @@ class CastChooser:
     building of ``laser_cost``, rooms on a 5 m grid: a full cast 207 us, culled 247; the Intel lab,
     every wall within range: 655 against 430). The first casts alternate (the very first of each
     way, cold, is not kept); then the median of each way's last ``KEPT`` casts decides, the other
-    way retried every ``RETRY_EVERY`` casts."""
+    way retried every ``RETRY_EVERY`` casts (``FAR_RETRY_EVERY`` while one way is far cheaper)."""
 
     FIRST = 10
-    RETRY_EVERY = 20
+    RETRY_EVERY = 20  # while the two ways cost within CLOSE of each other; else every FAR_RETRY_EVERY
+    FAR_RETRY_EVERY = 100
+    CLOSE = 0.7
     KEPT = 5
 
     def __init__(self):
@@ -166,8 +169,10 @@ class CastChooser:
     def cull_next(self) -> bool:
         if self.casts < self.FIRST:
             return self.casts % 2 == 0
-        cheaper = float(np.median(self.recent[True])) <= float(np.median(self.recent[False]))
-        return (not cheaper) if self.casts % self.RETRY_EVERY == 0 else cheaper
+        culled, full = _median(self.recent[True]), _median(self.recent[False])
+        cheaper = culled <= full
+        every = self.RETRY_EVERY if min(culled, full) > self.CLOSE * max(culled, full) else self.FAR_RETRY_EVERY
+        return (not cheaper) if self.casts % every == 0 else cheaper
 
     def record(self, culled: bool, seconds: float) -> None:
         self.casts += 1
@@ -178,6 +183,12 @@ class CastChooser:
         recent.append(seconds)
         if len(recent) > self.KEPT:
             del recent[0]
+
+
+def _median(values: list) -> float:
+    ordered = sorted(values)  # a handful of floats: numpy's median costs 50 us here
+    middle = len(ordered) // 2
+    return ordered[middle] if len(ordered) % 2 else 0.5 * (ordered[middle - 1] + ordered[middle])
 
 
 def lattice(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray):
@@ -252,13 +263,27 @@ def _cells_of_footprints(footprints, width, height):
 
 
 @compiled.jit
+def _beam_axis(du, dv):
+    """0 / 1: along +u / -u, 2 / 3: along +v / -v (the major axis and its sense); -1: vertical."""
+    if abs(du) < 1e-12 and abs(dv) < 1e-12:
+        return -1
+    if abs(du) >= abs(dv):
+        return 0 if du > 0 else 1
+    return 2 if dv > 0 else 3
+
+
+@compiled.jit
 def _cull(u0, v0, z0, directions, cos_yaw, sin_yaw, inv_resolution, cutoff, t_limit, width, height, clearance,
-          solid_z, cell_start, cell_entries, seen, stamp, groups, cullable, saved, hidden_group):
-    """Walk each beam a sample a cell along its major axis (at the cells' middles), collecting the
-    sampled cells' geoms: a cell the beam crosses is within a cell of a sampled one, and the lists
-    hold the footprints grown by a cell. A minor coordinate within rounding of a cell boundary
-    samples both cells. Empty stretches are jumped by the clearance; the walk ends at a sample
-    inside a box at the beam's height there within the cutoff, or past t_limit, or off the grid."""
+          solid_z, cell_start, cell_entries, seen, stamp, groups, cullable, saved, hidden_group, wedge_beams):
+    """Collect the geoms of every cell a beam crosses, up to where it is inside a box, and hide the
+    other cullable geoms. Beams are walked a column at a time along their major axis, a wedge of
+    up to ``wedge_beams`` neighbours at once (same major axis and sense): in each column the rows
+    any of them can cross (the corners of the slopes' and the column's ranges, with a rounding
+    margin) are taken; the wedge ends where every such cell is inside a box at the beams' heights
+    (within the cutoff), splits in two where only some are, and jumps empty stretches by the
+    clearance. A single beam ends where it passes through a box's cell. The walk also ends past
+    ``t_limit`` along the beams or off the grid."""
+    beams = directions.shape[0]
     count = 0
     # the cells around the laser's: it may stand on a boundary (a cast from a box's face hits it at 0)
     home_col, home_row = int(math.floor(u0)), int(math.floor(v0))
@@ -270,84 +295,126 @@ def _cull(u0, v0, z0, directions, cos_yaw, sin_yaw, inv_resolution, cutoff, t_li
                 if g >= 0 and seen[g] != stamp:
                     seen[g] = stamp
                     count += 1
-    for i in range(directions.shape[0]):
-        dx, dy, dz = directions[i, 0], directions[i, 1], directions[i, 2]
-        du = (cos_yaw * dx + sin_yaw * dy) * inv_resolution  # cells per metre along the beam
-        dv = (-sin_yaw * dx + cos_yaw * dy) * inv_resolution
-        speed = math.sqrt(du * du + dv * dv)
-        on_u = abs(du) >= abs(dv)
-        m0, n0, dm, dn = (u0, v0, du, dv) if on_u else (v0, u0, dv, du)
-        if abs(dm) < 1e-12:  # a vertical beam: the laser's own cells, taken above
-            continue
-        # the stretch of the beam over the grid (slab method)
-        t_in, t_out = 0.0, t_limit
-        for start, d, size in ((u0, du, width), (v0, dv, height)):
-            if abs(d) < 1e-12:
-                if start < 0.0 or start >= size:
-                    t_out = -1.0
-            else:
-                a, b = (0.0 - start) / d, (size - start) / d
-                if a > b:
-                    a, b = b, a
-                t_in, t_out = max(t_in, a), min(t_out, b)
-        if t_out < t_in:
-            continue
-        step = 1 if dm > 0 else -1
-        # cell index = major * major_stride + minor * minor_stride
+    du = np.empty(beams)
+    dv = np.empty(beams)
+    axis = np.empty(beams, dtype=np.int64)
+    for i in range(beams):
+        du[i] = (cos_yaw * directions[i, 0] + sin_yaw * directions[i, 1]) * inv_resolution  # cells per metre
+        dv[i] = (-sin_yaw * directions[i, 0] + cos_yaw * directions[i, 1]) * inv_resolution
+        axis[i] = _beam_axis(du[i], dv[i])
+    on_grid = 0.0 <= u0 < width and 0.0 <= v0 < height
+    # work: (first beam, last beam, first column); a wedge that splits pushes its halves
+    first = np.empty(2 * beams + 2, dtype=np.int64)
+    last = np.empty(2 * beams + 2, dtype=np.int64)
+    start = np.empty(2 * beams + 2, dtype=np.int64)
+    top = 0
+    i = beams - 1
+    while i >= 0:  # pushed last to first: walked in order
+        j = i
+        if axis[i] >= 0 and on_grid:
+            while j - 1 >= 0 and i - (j - 1) < wedge_beams and axis[j - 1] == axis[i]:
+                j -= 1
+        if axis[i] >= 0:
+            first[top], last[top], start[top] = j, i, -1
+            top += 1
+        i = j - 1
+    while top > 0:
+        top -= 1
+        lo, hi, column = first[top], last[top], start[top]
+        on_u = axis[lo] <= 1
+        step = 1 if axis[lo] == 0 or axis[lo] == 2 else -1
+        m0, n0 = (u0, v0) if on_u else (v0, u0)
         major_stride, minor_stride = (1, width) if on_u else (width, 1)
         major_size, minor_size = (width, height) if on_u else (height, width)
-        spacing = 1.0 / abs(dm)  # t across a column
-        columns_per_cell = abs(dm) / speed  # columns crossed per cell of travel along the beam
-        major = int(math.floor(m0 + t_in * dm))
-        t_mid = (major + 0.5 - m0) / dm
-        while t_mid - 0.5 * spacing <= t_out:
-            minor_mid = n0 + t_mid * dn
-            middle = int(math.floor(minor_mid))
-            if major < 0 or major >= major_size or middle < 0 or middle >= minor_size:  # the grid's edge
-                major += step
-                t_mid += spacing
+        slope_low, slope_high = np.inf, -np.inf  # minor cells per major cell
+        rate_low, rate_high = np.inf, -np.inf  # height per metre
+        fast, slow = 0.0, np.inf  # major cells per metre
+        ratio = np.inf  # major cells per cell travelled, the least
+        for b in range(lo, hi + 1):
+            dm, dn = (du[b], dv[b]) if on_u else (dv[b], du[b])
+            slope = dn / dm
+            slope_low, slope_high = min(slope_low, slope), max(slope_high, slope)
+            rate_low, rate_high = min(rate_low, directions[b, 2]), max(rate_high, directions[b, 2])
+            fast, slow = max(fast, abs(dm)), min(slow, abs(dm))
+            ratio = min(ratio, abs(dm) / math.sqrt(du[b] * du[b] + dv[b] * dv[b]))
+        t_end = t_limit
+        if column < 0:
+            if on_grid:
+                column = int(math.floor(m0))
+            else:  # one beam from off the grid: from where it enters (slab method)
+                t_in, t_out = 0.0, t_limit
+                for origin, d, size in ((u0, du[lo], width), (v0, dv[lo], height)):
+                    if abs(d) < 1e-12:
+                        if origin < 0.0 or origin >= size:
+                            t_out = -1.0
+                    else:
+                        entry, leave = (0.0 - origin) / d, (size - origin) / d
+                        if entry > leave:
+                            entry, leave = leave, entry
+                        t_in, t_out = max(t_in, entry), min(t_out, leave)
+                if t_out < t_in:
+                    continue
+                dm_lo = du[lo] if on_u else dv[lo]
+                column = min(max(int(math.floor(m0 + t_in * dm_lo)), 0), major_size - 1)
+                t_end = t_out
+        while 0 <= column < major_size:
+            near = max(float(column), m0) if step > 0 else min(float(column + 1), m0)
+            far = float(column + 1) if step > 0 else float(column)
+            near_offset, far_offset = near - m0, far - m0
+            t_near = abs(near_offset) / fast  # the least along any of the beams
+            if t_near > t_end:
+                break
+            t_far = abs(far_offset) / slow  # the most
+            corners = (near_offset * slope_low, near_offset * slope_high, far_offset * slope_low,
+                       far_offset * slope_high)
+            minor_low, minor_high = n0 + min(corners), n0 + max(corners)
+            row_low, row_high = int(math.floor(minor_low - 1e-6)), int(math.floor(minor_high + 1e-6))
+            clipped = row_low < 0 or row_high >= minor_size
+            row_low, row_high = max(row_low, 0), min(row_high, minor_size - 1)
+            if row_low > row_high:
+                break  # off the grid's side: the beams only go further off
+            free = 255
+            for minor in range(row_low, row_high + 1):
+                free = min(free, clearance[column * major_stride + minor * minor_stride])
+            if free > 0:  # nothing within ``free`` cells of any beam here: skip the columns in reach
+                column += step * (int(free * ratio) + 1)
                 continue
-            free = clearance[major * major_stride + middle * minor_stride]
-            if free > 0:  # nothing within ``free`` cells of this one: skip the columns in reach
-                skip = int(free * columns_per_cell)
-                major += step * (skip + 1)
-                t_mid += spacing * (skip + 1)
-                continue
-            # the rows the beam crosses in this column (within rounding of a boundary: both)
-            t_low = max(t_mid - 0.5 * spacing, 0.0)
-            t_high = min(t_mid + 0.5 * spacing, t_out)
-            n_low, n_high = n0 + t_low * dn, n0 + t_high * dn
-            if n_low > n_high:
-                n_low, n_high = n_high, n_low
-            z_low, z_high = z0 + t_low * dz, z0 + t_high * dz
-            stop = False
-            for minor in range(max(int(math.floor(n_low - 1e-6)), 0),
-                               min(int(math.floor(n_high + 1e-6)), minor_size - 1) + 1):
-                cell = major * major_stride + minor * minor_stride
+            heights = (t_near * rate_low, t_near * rate_high, t_far * rate_low, t_far * rate_high)
+            z_low, z_high = z0 + min(heights), z0 + max(heights)
+            blocked = not clipped and t_far <= cutoff  # every row a box's inside at the beams' heights
+            some = False  # some row is
+            for minor in range(row_low, row_high + 1):
+                cell = column * major_stride + minor * minor_stride
+                inside = False
                 for k in range(cell_start[cell], cell_start[cell + 1]):
                     g = cell_entries[k]
-                    if g < 0:  # a box's inside: a beam through it at the box's height stops here
-                        # (within the cutoff: beyond it the cast may have dropped the box, not what is behind)
-                        through = n_high > minor + 1e-6 and n_low < minor + 1.0 - 1e-6 and t_low < t_high <= cutoff
-                        low, high = solid_z[-g - 1, 0], solid_z[-g - 1, 1]
-                        if through and low <= z_low <= high and low <= z_high <= high:
-                            stop = True
+                    if g < 0:
+                        inside = solid_z[-g - 1, 0] <= z_low and z_high <= solid_z[-g - 1, 1]
+                        if inside and hi == lo:  # one beam: through the cell, not along its edge
+                            inside = (minor_high > minor + 1e-6 and minor_low < minor + 1.0 - 1e-6
+                                      and t_far > t_near and t_far <= cutoff)
                     elif seen[g] != stamp:
                         seen[g] = stamp
                         count += 1
-            if stop:
+                some = some or inside
+                blocked = blocked and inside
+            if hi == lo:
+                if some:
+                    break
+            elif blocked:
                 break
-            major += step
-            t_mid += spacing
-    for k in range(cullable.shape[0]):
+            elif some:  # the wedge's edge meets a wall: its halves from this column on
+                middle = (lo + hi) // 2
+                first[top], last[top], start[top] = middle + 1, hi, column
+                first[top + 1], last[top + 1], start[top + 1] = lo, middle, column
+                top += 2
+                break
+            column += step
+    for k in range(cullable.shape[0]):  # ``saved`` holds each group, by position in cullable
         g = cullable[k]
         saved[k] = groups[g]
-        groups[g] = hidden_group
-    # the geoms collected get their own group back (``saved`` holds it, by position in cullable)
-    for k in range(cullable.shape[0]):
-        g = cullable[k]
-        if seen[g] == stamp:
-            groups[g] = saved[k]
+        if seen[g] != stamp:
+            groups[g] = hidden_group
     return count
 
 
