@@ -14,26 +14,27 @@ static geoms cost its broad phase, not its kinematics) and the time to build the
 world, or to be refused as one.
 
 Measured here with MuJoCo 4.2.0 (2 shared cores; ``duckiesim bench``, 8 poses, 5 rounds), scan /
-physics step (sleeping on: ``duckiesim.world``), the default world (20 geoms) 187 us / 7.8 us:
+physics step (sleeping on: ``duckiesim.world``), the default world (20 geoms) 81 us / 7.7 us. The
+laser culls (``duckiesim.ray_culling``: each cast tests only the static geoms a beam can reach,
+the same scans to the bit; culled or full, whichever ``CastChooser`` finds cheaper there):
 
-| geoms as boxes | boxes (kept) | bodies of 64 boxes |
+| geoms as boxes | culled, as the laser casts | full cast (``lidar.USE_CULLING`` off) |
 |---|---|---|
-| 250 | 219 us (1.2x) | 217 us (1.2x) |
-| 1,300 | 289 us (1.5x) | 285 us (1.5x) |
-| 2,800 | 353 us (1.9x) / 26 us | 337 us (1.8x) / 80 us |
-| 10,000 | 499 us (2.7x) / 18 us | 454 us (2.4x) / 263 us |
+| 250 | 106 us (1.3x) / 9.6 us | 104 us (1.2x) |
+| 1,300 | 153 us (1.9x) / 12.3 us | |
+| 2,800 | 163 us (2.0x) / 13.6 us | 216 us (2.5x) |
+| 10,000 | 178 us (2.2x) / 17.1 us | 396 us (4.6x) |
 
-(MuJoCo 4.0.1 took 5.50 ms a scan for the 2,800 boxes, 2.55 ms grouped in bodies.) The cost is
-``mj_multiRay``'s pass over the geoms within its cutoff (the laser's range_max): about 0.2 us a
-geom a scan, so a building whose walls are all within range costs most. The Intel lab map as a
-world (3,583 geoms, nearly all within the 30 m range): 550-900 us a scan; its cost falls with the
-cutoff (10 m: 0.73x, 5 m: 0.55x of the 30 m figure). Grouping the boxes in static bodies saves 5%
-of a scan and costs the broad phase 10x (a step of 80 against 26 us), so the walls stay on the
-world body. Not kept either: merged meshes (the boxes invisible, the outline as meshes a 10 m tile
-each) scan no faster (the Intel map) or 3x slower (the 2,800-box building): the invisible boxes
-still cost their pass; a height field for the laser
-took 4.4 s a scan (``mj_rayHfield`` tests every cell under a ray's bounding box) and was wrong by up
-to 5.7 m (its walls are slopes between samples).
+(MuJoCo 4.0.1 took 5.50 ms a scan for the 2,800 boxes, 2.55 ms grouped in bodies.) A full cast
+costs ``mj_multiRay``'s pass over the geoms within its cutoff (the laser's range_max), occluded or
+not: a building whose walls are all within range costs most. The Intel lab map as a world (3,583
+geoms, nearly all within the 30 m range): 655 us a full scan at random poses, 430 culled. Grouping
+the boxes in static bodies saves nothing culled and costs the broad phase 3-8x (a step of 45
+against 14 us at 2,800), so the walls stay on the world body. Not kept either: merged meshes (the
+boxes invisible, the outline as meshes a 10 m tile each) scan no faster (the Intel map) or 3x
+slower (the 2,800-box building): the invisible boxes still cost their pass; a height field for
+the laser took 4.4 s a scan (``mj_rayHfield`` tests every cell under a ray's bounding box) and
+was wrong by up to 5.7 m (its walls are slopes between samples).
 """
 
 from __future__ import annotations

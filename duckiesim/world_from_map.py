@@ -5,14 +5,14 @@ with axis-aligned rectangles (so a 2000 x 2000 building map stays within a few t
 extrudes each into a 0.5 m box, and puts the spawn site at the free spot farthest from any wall or
 unknown cell. Unknown cells get no walls: the map says nothing about them.
 
-The boxes stay on the world body (``walls="boxes"``). With MuJoCo 4.2 a 720-beam scan of a
-2,800-box building costs 1.9x the default world's (4.0.1: 5.50 ms, 29x), and with sleeping on
-(``duckiesim.world``) the physics step skips the static geoms' kinematics: 26 us a step against
-80 us for the same boxes grouped 64 to a static body by a k-d split of their centres
-(``walls="bodies"``, kept as a measured option: its scan is 5% cheaper, its broad phase 10x
-dearer). ``duckiesim.laser_cost`` has the measurements. The world's obstacles
-(``world.World.obstacles``: drawing, mapping, clutter) are read from the compiled model, the
-geoms of the world body and of static bodies alike.
+The boxes stay on the world body (``walls="boxes"``). With MuJoCo 4.2 and the laser's culling
+(``duckiesim.ray_culling``: the beams walk the map's own grid, so a cast tests only the walls they
+can reach) a 720-beam scan of a 2,800-box building costs 2.0x the default world's (4.0.1: 5.50
+ms, 29x), and with sleeping on (``duckiesim.world``) the physics step skips the static geoms'
+kinematics: 14 us a step against 45 us for the same boxes grouped 64 to a static body by a k-d
+split of their centres (``walls="bodies"``, kept as a measured option). ``duckiesim.laser_cost``
+has the measurements. The world's obstacles (``world.World.obstacles``: drawing, mapping, clutter)
+are read from the compiled model, the geoms of the world body and of static bodies alike.
 """
 
 from __future__ import annotations
