@@ -640,6 +640,10 @@ def _cmd_replay(args) -> int:
     if relations and relations.get("relations_used"):
         parts.append(f"relations ({relations['relations_used']}): {relations['translational_mean_m']:.3f} m, "
                      f"{relations['rotational_mean_deg']:.2f} deg")
+    if metrics.get("beyond_10cm_checked_by_relations"):
+        parts.append(f"of the {metrics['beyond_10cm']} poses beyond 10 cm, the relations agree with the estimate at "
+                     f"{metrics['beyond_10cm_relations_agree_with_estimate']} of the "
+                     f"{metrics['beyond_10cm_checked_by_relations']} they reach")
     if result.out:
         parts.append(f"results in {result.out}")
     print("; ".join(parts), file=sys.stderr)

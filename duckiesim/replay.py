@@ -49,6 +49,13 @@ REFERENCE_STDDEV_M = 0.02
 REFERENCE_STDDEV_DEG = 0.5
 WITHIN_M = 0.10  # within_10cm_share
 BEYOND_M = 0.30  # beyond_30cm
+# A scored pose beyond WITHIN_M of the reference is put to the relations (ground truth of relative
+# motion, independent of the reference): those with an end within RELATION_WINDOW_S of it, if
+# at least RELATION_MIN_COUNT, agreeing with the estimate to RELATION_AGREE_M (median) say the
+# reference, not the estimate, is the likelier to be off there.
+RELATION_WINDOW_S = 1.0
+RELATION_MIN_COUNT = 2
+RELATION_AGREE_M = 0.05
 SCORE_ON = ("all", "even", "odd")
 
 RESULT_FILES = tuple(dict.fromkeys((*RUN_RESULT_FILES, "reference.tum")))
@@ -383,7 +390,13 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
         from duckiesim.relations import relation_errors
 
         tolerance = options.relations_tolerance_s
-        metrics["relations_estimate"] = relation_errors(stamps, estimates, setup.relations, tolerance).summary()
+        estimate_relations = relation_errors(stamps, estimates, setup.relations, tolerance)
+        metrics["relations_estimate"] = estimate_relations.summary()
+        if setup.reference is not None and setup.scored()[:count].any():
+            scored = setup.scored()[:count]
+            reference = np.array(records.map_T_base)
+            error = np.hypot(*(estimates[scored, :2] - reference[scored, :2]).T)
+            metrics.update(relations_at_far_poses(stamps[scored][error > WITHIN_M], estimate_relations))
         if setup.reference is not None:
             reference = np.array(records.map_T_base)
             have = np.isfinite(reference[:, 0])
@@ -393,6 +406,25 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
                 metrics["relations_estimate_at_reference_scans"] = relation_errors(
                     stamps[have], estimates[have], setup.relations, tolerance).summary()
     return metrics
+
+
+def relations_at_far_poses(far_stamps, estimate_relations) -> dict:
+    """For the scored poses beyond WITHIN_M of the reference (``far_stamps``): how many the
+    relations near them check (at least RELATION_MIN_COUNT relations with an end within
+    RELATION_WINDOW_S) and at how many of those they agree with the estimate (median
+    translational error within RELATION_AGREE_M): there the reference is the likelier one off."""
+    relations = estimate_relations.relations
+    errors = estimate_relations.translational_m
+    checked = agree = 0
+    for stamp in np.asarray(far_stamps, dtype=float):
+        near = estimate_relations.used & ((np.abs(relations.t1 - stamp) <= RELATION_WINDOW_S)
+                                          | (np.abs(relations.t2 - stamp) <= RELATION_WINDOW_S))
+        if near.sum() < RELATION_MIN_COUNT:
+            continue
+        checked += 1
+        agree += int(np.median(errors[near]) <= RELATION_AGREE_M)
+    return {"beyond_10cm": int(len(far_stamps)), "beyond_10cm_checked_by_relations": checked,
+            "beyond_10cm_relations_agree_with_estimate": agree}
 
 
 def _resolved_config(setup: ReplaySetup) -> dict:

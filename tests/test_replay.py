@@ -283,3 +283,26 @@ def test_a_log_map_without_poses_uses_the_front_end(head_log, tmp_path):
     assert figures["front_end_failed_scans"] == 0
     relations = figures["relations"]  # the map's poses on the relations among its first 400 scans
     assert relations["relations_used"] > 5 and relations["translational_mean_m"] < 0.1
+
+
+def test_far_poses_are_put_to_the_relations():
+    # A trajectory that is right everywhere but where it wanders off for a second: relations of
+    # the true motion agree with it near the poses a wrong reference puts far, not near its own slip.
+    from duckiesim import se2
+    from duckiesim.relations import Relations, relation_errors
+    from duckiesim.replay import relations_at_far_poses
+
+    stamps = np.arange(0.0, 60.0, 0.1)
+    truth = np.column_stack([0.2 * stamps, np.sin(0.1 * stamps), 0.05 * stamps])
+    estimate = truth.copy()
+    slip = (stamps > 40.0) & (stamps < 41.0)
+    estimate[slip, 0] += 0.3  # the estimate's own error, for a second
+    starts = np.arange(0, len(stamps) - 10, 3)
+    delta = np.array([se2.compose(se2.inverse(truth[i]), truth[i + 10]) for i in starts])
+    relations = Relations(stamps[starts], stamps[starts + 10], delta)
+    errors = relation_errors(stamps, estimate, relations)
+    # the reference is off at 10 s and 20 s (the estimate right), the estimate at 40.5 s;
+    # at 70 s no relation reaches
+    far = relations_at_far_poses(np.array([10.0, 20.0, 40.5, 70.0]), errors)
+    assert far == {"beyond_10cm": 4, "beyond_10cm_checked_by_relations": 3,
+                   "beyond_10cm_relations_agree_with_estimate": 2}
