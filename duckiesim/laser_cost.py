@@ -13,17 +13,17 @@ static geoms cost its broad phase, not its kinematics) and the time to build the
 ``speckle_build_seconds``: how long a speckled map (isolated occupied cells) takes to become a
 world, or to be refused as one.
 
-Measured here with MuJoCo 4.2.0 (2 shared cores; ``duckiesim bench``, 8 poses, 5 rounds), scan /
-physics step (sleeping on: ``duckiesim.world``), the default world (20 geoms) 81 us / 7.7 us. The
-laser culls (``duckiesim.ray_culling``: each cast tests only the static geoms a beam can reach,
-the same scans to the bit; culled or full, whichever ``CastChooser`` finds cheaper there):
+Measured here with MuJoCo 4.2.0 (2 shared cores; ``duckiesim bench``'s table, 8 poses, 5 rounds),
+scan / physics step (sleeping on: ``duckiesim.world``), the default world (20 geoms) 83 us / 7.7 us.
+The laser culls (``duckiesim.ray_culling``: each cast tests only the static geoms a beam can reach,
+the same scans to the bit) in worlds of 500 static geoms or more:
 
-| geoms as boxes | culled, as the laser casts | full cast (``lidar.USE_CULLING`` off) |
+| geoms as boxes | culled, as the laser casts | full cast (``lidar.USE_CULLING`` off), the same process |
 |---|---|---|
-| 250 | 106 us (1.3x) / 9.6 us | 104 us (1.2x) |
-| 1,300 | 153 us (1.9x) / 12.3 us | |
-| 2,800 | 163 us (2.0x) / 13.6 us | 216 us (2.5x) |
-| 10,000 | 178 us (2.2x) / 17.1 us | 396 us (4.6x) |
+| 250 | 103 us (1.2x) / 9.6 us, not culled | 104 us (1.2x) |
+| 1,300 | 157 us (1.9x) / 12.3 us | 176 us (2.0x) |
+| 2,800 | 166 us (2.0x) / 13.6 us | 214 us (2.4x) |
+| 10,000 | 188 us (2.3x) / 17.1 us | 307 us (3.5x) |
 
 (MuJoCo 4.0.1 took 5.50 ms a scan for the 2,800 boxes, 2.55 ms grouped in bodies.) A full cast
 costs ``mj_multiRay``'s pass over the geoms within its cutoff (the laser's range_max), occluded or

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from duckiesim import laser_effects, laser_kernel
-from duckiesim.ray_culling import CastChooser, RayCulling
+from duckiesim.ray_culling import RayCulling
 from duckiesim.laser_effects import IDEAL, LaserEffects
 from duckiesim.scan import LaserSpec
 from duckiesim.world import ROBOT_GEOM_GROUP
@@ -49,8 +49,6 @@ class Lidar:
         if USE_CULLING and data is not None:
             opaque = ~self._schedule.surfaces.transparent[:-1] if self.scheduled else None
             self.culling = RayCulling.of(model, data, ROBOT_GEOM_GROUP, opaque=opaque)
-            if self.culling is not None:
-                self.culling.chooser = CastChooser()
         if self.scheduled:
             self._schedule.culling = self.culling
         angles = spec.angles

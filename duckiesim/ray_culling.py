@@ -3,30 +3,35 @@
 ``mj_multiRay`` prepares every geom within its cutoff (bounding angles from eight box corners)
 and tests each beam against every geom whose angles it falls in, occluded or not: in a building
 whose walls are all within the laser's 30 m, most of a scan's cost is walls behind walls (the
-Intel lab map as a world, 3,583 geoms: about 1 ms a scan against 0.2 ms with the walls the beams
-hit only). Before each cast, each beam walks a 2D grid of the static geoms' footprints (exact
-cell traversal, jumping through empty space by a distance field) and collects the geoms whose
-footprint, grown by one cell, touches a cell it crosses, until it enters a cell lying wholly inside
-a vertical box at a height the beam is at there: the beam hits that box, or something nearer,
-there at the latest. Only the geoms collected keep their group for the cast; the other static
-geoms are put in a group the cast excludes (the robot's own), and given their groups back after it.
+Intel lab map as a world, 3,583 geoms: 655 us a scan at random poses, about 190 us cast against
+the walls the beams hit only). Before each cast the beams walk a 2D grid of the static geoms'
+footprints (``lattice``: a map world's own grid, so its walls fill whole cells), a column at a
+time along each beam's major axis, eight neighbouring beams at once as a wedge that splits where a
+wall meets it; in each column they take the rows they can cross (with a rounding margin) and the
+geoms listed there, jump empty stretches by a distance field, and stop where they pass through a
+cell wholly inside an upright box at the box's height, within the cutoff: each beam hits that box
+there, or something nearer. The collected geoms keep their groups for the cast; the other static
+geoms wait in a group every cast excludes (the robot's own) and get theirs back after it.
 
-A geom a beam can hit is never culled: the beam reaches it through the cells walked (its footprint
-contains the hit's projection; the one-cell growth absorbs rounding at cell boundaries), and the
-walk runs past the cutoff by the largest geom's bounding radius (``mj_multiRay`` reports hits
-beyond its cutoff on a geom that reaches within it). So the cast's distances, geoms and normals are
-those of the full cast: ``tests/test_ray_culling.py`` holds them equal, bit for bit, on the
-Intel map world and on synthetic buildings at random poses, tilted and level.
+A geom a beam can hit is never hidden: the beam crosses the cells of the hit's footprint, the
+rounding margin takes both cells at a boundary, the cells around the laser are always taken (a
+laser on a box's face hits it at 0), a box beyond the cutoff never stops a walk (the cast may drop
+it and hit what is behind), and the walk runs past the cutoff by twice the largest geom's bounding
+radius (``mj_multiRay`` reports hits beyond its cutoff on geoms that reach within it). So the
+cast's distances, geoms and normals are the full cast's, bit for bit: ``tests/test_ray_culling.py``
+holds them equal on buildings at several origins and resolutions, beams one at a time along grid
+lines and from box corners, lasers outside the walls, tilted fans, short cutoffs, low walls with
+tall geoms behind, moved and removed walls, glass, loose MJCF primitives, and whole runs.
 
-Moving geoms (mocap bodies, jointed bodies: people, doors, the robot) are never culled, nor
-planes (``mj_multiRay`` takes planes whatever their group). Needs numba (``compiled``): without
-it scans take the full cast.
+Moving geoms (mocap bodies, jointed bodies: people, doors, the robot) are never hidden, nor planes
+(``mj_multiRay`` takes planes whatever their group). Worlds under MIN_STATIC_GEOMS static geoms
+keep the full cast (the walk costs about 0.1 us a beam); without numba (``compiled``) every world
+does.
 """
 
 from __future__ import annotations
 
 import math
-import time
 
 import mujoco
 import numpy as np
@@ -34,7 +39,7 @@ from scipy import ndimage
 
 from duckiesim import compiled
 
-MIN_STATIC_GEOMS = 200  # below this a full cast is as cheap (the default world: 18 geoms)
+MIN_STATIC_GEOMS = 500  # below this a full cast is as cheap (250 boxes: 100 us full, 105 culled)
 DEFAULT_RESOLUTION_M = 0.05  # the grid of an MJCF world (a map world's is its map's)
 MAX_GRID_CELLS = 16_000_000  # 4,000 x 4,000: a grid larger than this is not built (full casts)
 WEDGE_BEAMS = 8  # neighbouring beams walked as one wedge while none of them meets a wall
@@ -95,20 +100,18 @@ class RayCulling:
         reach = float(model.geom_rbound[self.cullable].max()) if len(self.cullable) else 0.0
         self.walk_beyond_m = 2.0 * reach + 2.0 * resolution
         self.last_candidates = 0
-        self.chooser: CastChooser | None = None  # None: always cull (tests, measurements)
-        self._culled, self._began = False, 0.0
 
     @classmethod
     def of(cls, model: mujoco.MjModel, data: mujoco.MjData, hidden_group: int, frame=None, opaque=None,
-           minimum_geoms: int = MIN_STATIC_GEOMS):
+           minimum_geoms: int | None = None):
         """The culling of a world's static geoms, or None where a full cast is as good: too few
-        of them (below ``minimum_geoms``), no numba, or a grid too large. ``hidden_group``: a group every cast excludes (the
+        of them (below ``minimum_geoms``, default MIN_STATIC_GEOMS), no numba, or a grid too large. ``hidden_group``: a group every cast excludes (the
         robot's), where culled geoms wait; ``opaque``: (ngeom,) bool, False for geoms a beam may
         pass through."""
         if not compiled.AVAILABLE:
             return None
         cullable = static_geoms(model) & (model.geom_group != hidden_group)
-        if cullable.sum() < minimum_geoms:
+        if cullable.sum() < (MIN_STATIC_GEOMS if minimum_geoms is None else minimum_geoms):
             return None
         opaque = np.ones(model.ngeom, dtype=bool) if opaque is None else np.asarray(opaque, dtype=bool)
         try:
@@ -119,12 +122,7 @@ class RayCulling:
 
     def cull(self, origin: np.ndarray, directions: np.ndarray, cutoff: float) -> None:
         """Hide the static geoms no beam (``directions``: (N, 3) unit, world) from ``origin`` can
-        hit within the cutoff, unless ``chooser`` says the full cast is cheaper here; the cast
-        follows, then ``restore`` (which gives the groups back and times the cast)."""
-        self._began = time.perf_counter()
-        self._culled = self.chooser is None or self.chooser.cull_next()
-        if not self._culled:
-            return
+        hit within the cutoff; the cast follows, then ``restore``."""
         self.stamp += 1
         if self.stamp == np.iinfo(np.int32).max:
             self.seen[:] = 0
@@ -140,55 +138,8 @@ class RayCulling:
             self.cullable, self.saved, self.hidden_group, WEDGE_BEAMS)
 
     def restore(self) -> None:
-        if self._culled:
-            _restore(self.groups, self.cullable, self.saved)
-        if self.chooser is not None:
-            self.chooser.record(self._culled, time.perf_counter() - self._began)
-
-
-class CastChooser:
-    """Culled or full, whichever has been cheaper here lately: both give the same scan, so the
-    choice changes the time, never a file. The walk costs about 0.2 us a beam; the full cast's
-    cost is the geoms in range, which changes as the robot moves through a building (the 2,800-box
-    building of ``laser_cost``, rooms on a 5 m grid: a full cast 207 us, culled 247; the Intel lab,
-    every wall within range: 655 against 430). The first casts alternate (the very first of each
-    way, cold, is not kept); then the median of each way's last ``KEPT`` casts decides, the other
-    way retried every ``RETRY_EVERY`` casts (``FAR_RETRY_EVERY`` while one way is far cheaper)."""
-
-    FIRST = 10
-    RETRY_EVERY = 20  # while the two ways cost within CLOSE of each other; else every FAR_RETRY_EVERY
-    FAR_RETRY_EVERY = 100
-    CLOSE = 0.7
-    KEPT = 5
-
-    def __init__(self):
-        self.casts = 0
-        self.culled_casts = 0
-        self.recent = {True: [], False: []}
-
-    def cull_next(self) -> bool:
-        if self.casts < self.FIRST:
-            return self.casts % 2 == 0
-        culled, full = _median(self.recent[True]), _median(self.recent[False])
-        cheaper = culled <= full
-        every = self.RETRY_EVERY if min(culled, full) > self.CLOSE * max(culled, full) else self.FAR_RETRY_EVERY
-        return (not cheaper) if self.casts % every == 0 else cheaper
-
-    def record(self, culled: bool, seconds: float) -> None:
-        self.casts += 1
-        self.culled_casts += culled
-        if self.casts <= 2:  # each way's first cast: caches cold, a kernel loaded
-            return
-        recent = self.recent[culled]
-        recent.append(seconds)
-        if len(recent) > self.KEPT:
-            del recent[0]
-
-
-def _median(values: list) -> float:
-    ordered = sorted(values)  # a handful of floats: numpy's median costs 50 us here
-    middle = len(ordered) // 2
-    return ordered[middle] if len(ordered) % 2 else 0.5 * (ordered[middle - 1] + ordered[middle])
+        """The hidden geoms' groups back (after the cast, whatever happened in it)."""
+        _restore(self.groups, self.cullable, self.saved)
 
 
 def lattice(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray):

@@ -39,7 +39,7 @@ def _assert_same_casts(world, poses, rng, *, tilted=True, opaque=None, cutoffs=(
     model = world.model
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    culling = ray_culling.RayCulling.of(model, data, ROBOT_GEOM_GROUP, opaque=opaque)
+    culling = ray_culling.RayCulling.of(model, data, ROBOT_GEOM_GROUP, opaque=opaque, minimum_geoms=1)
     assert culling is not None
     groups = model.geom_group.copy()
     candidates = []
@@ -210,6 +210,7 @@ def test_an_mjcf_world_of_loose_boxes(tmp_path, mybot):
 
 
 def test_a_run_scans_and_localizes_the_same_culled_or_not(tmp_path, monkeypatch):
+    monkeypatch.setattr(ray_culling, "MIN_STATIC_GEOMS", 100)
     building = laser_cost.synthetic_building(400, seed=4)
     world = str(save_map(building, tmp_path / "building"))
     logs = {}
@@ -225,6 +226,7 @@ def test_a_run_scans_and_localizes_the_same_culled_or_not(tmp_path, monkeypatch)
 
 
 def test_a_scheduled_laser_with_glass_scans_the_same_culled_or_not(tmp_path, mybot, monkeypatch):
+    monkeypatch.setattr(ray_culling, "MIN_STATIC_GEOMS", 100)
     building = laser_cost.synthetic_building(300, seed=6)
     world_path = save_map(building, tmp_path / "building")
     effects = LaserEffects(sweep=True, materials=(Material(geoms="cells_1*", transparent=True),))
@@ -254,25 +256,8 @@ def test_small_worlds_and_no_numba_take_the_full_cast(mybot, monkeypatch):
     assert ray_culling.RayCulling.of(world.model, data, ROBOT_GEOM_GROUP, minimum_geoms=1) is None
 
 
-def test_the_chooser_takes_the_cheaper_cast_and_keeps_checking_the_other():
-    chooser = ray_culling.CastChooser()
-    cost = {True: 1.0, False: 3.0}  # culling three times cheaper, then the other way round
-    taken = []
-    for cast in range(400):
-        if cast == 200:
-            cost = {True: 3.0, False: 1.0}
-        culled = chooser.cull_next()
-        taken.append(culled)
-        chooser.record(culled, cost[culled])
-    first = taken[:chooser.FIRST]
-    assert first == [True, False] * (chooser.FIRST // 2)  # both ways measured first
-    settled, changed = np.array(taken[20:200]), np.array(taken[240:])
-    assert settled.mean() > 0.9 and changed.mean() < 0.1  # the cheaper way nearly always
-    assert 0 < (~settled).sum() and 0 < changed.sum()  # the other way still tried now and then
-    assert chooser.culled_casts == sum(taken)
-
-
-def test_a_lidar_in_a_building_chooses_and_scans_the_same(tmp_path, mybot, monkeypatch):
+def test_a_lidar_in_a_building_scans_the_same_culled_or_not(tmp_path, mybot, monkeypatch):
+    monkeypatch.setattr(ray_culling, "MIN_STATIC_GEOMS", 100)
     world = build_world(mybot, save_map(laser_cost.synthetic_building(500, seed=8), tmp_path / "b"))
     data = mujoco.MjData(world.model)
     mujoco.mj_forward(world.model, data)
@@ -285,6 +270,4 @@ def test_a_lidar_in_a_building_chooses_and_scans_the_same(tmp_path, mybot, monke
         world_T_laser = np.eye(4)
         world_T_laser[:3, 3] = [*world.spawn_map_T_base[:2], 0.15]
         scans[culled] = np.stack([laser.scan(data, world_T_laser) for _ in range(30)])
-        if culled:
-            assert laser.culling.chooser.casts == 30 and 4 <= laser.culling.chooser.culled_casts <= 30
     np.testing.assert_array_equal(scans[True], scans[False])
