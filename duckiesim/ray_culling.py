@@ -16,17 +16,21 @@ geoms wait in a group every cast excludes (the robot's own) and get theirs back 
 A geom a beam can hit is never hidden: the beam crosses the cells of the hit's footprint, the
 rounding margin takes both cells at a boundary, the cells around the laser are always taken (a
 laser on a box's face hits it at 0), a box beyond the cutoff never stops a walk (the cast may drop
-it and hit what is behind), and the walk runs past the cutoff by twice the largest geom's bounding
-radius (``mj_multiRay`` reports hits beyond its cutoff on geoms that reach within it). So the
-cast's distances, geoms and normals are the full cast's, bit for bit: ``tests/test_ray_culling.py``
-holds them equal on buildings at several origins and resolutions, beams one at a time along grid
-lines and from box corners, lasers outside the walls, tilted fans, short cutoffs, low walls with
-tall geoms behind, moved and removed walls, glass, loose MJCF primitives, and whole runs.
+it and hit what is behind), and the walk runs past the cutoff by twice the largest bounding radius
+among the geoms reaching at most BIG_GEOM_M from their centre (``mj_multiRay`` reports hits beyond
+its cutoff on geoms that reach within it); the bigger ones (a building's long outer walls) are kept whenever a walk ran that
+far without a stop. So the cast's distances, geoms and normals are the full cast's, bit for bit
+(the laser's effects use distances past its range: mixed pixels, short returns):
+``tests/test_ray_culling.py`` holds them equal on buildings at several origins and resolutions,
+beams one at a time along grid lines and from box corners, lasers outside the walls, tilted fans,
+short cutoffs, low walls with tall geoms behind, moved and removed walls, glass, loose MJCF
+primitives, and whole runs.
 
 Moving geoms (mocap bodies, jointed bodies: people, doors, the robot) are never hidden, nor planes
-(``mj_multiRay`` takes planes whatever their group). Worlds under MIN_STATIC_GEOMS static geoms
-keep the full cast (the walk costs about 0.1 us a beam); without numba (``compiled``) every world
-does.
+(``mj_multiRay`` takes planes whatever their group). A cast culls only where MIN_STATIC_GEOMS
+geoms or more lie within reach of the laser (counted on blocks): the walk costs about 0.1 us a
+beam, and a full cast past few geoms costs less (a 200 m hall with 1,500 boxes scattered in it:
+100 us full, 220 culled). Without numba (``compiled``) every cast is a full one.
 """
 
 from __future__ import annotations
@@ -39,9 +43,14 @@ from scipy import ndimage
 
 from duckiesim import compiled
 
+# Geoms reaching further than this from their centre: the walk runs past the cutoff by twice the
+# largest radius of the others only (a building's outer walls, 200 m long, would have every beam
+# walk 200 m), and these are kept for a cast whenever a walk ran out that way without a stop
+BIG_GEOM_M = 2.0
 MIN_STATIC_GEOMS = 500  # below this a full cast is as cheap (250 boxes: 100 us full, 105 culled)
 DEFAULT_RESOLUTION_M = 0.05  # the grid of an MJCF world (a map world's is its map's)
-MAX_GRID_CELLS = 16_000_000  # 4,000 x 4,000: a grid larger than this is not built (full casts)
+MAX_GRID_CELLS = 9_000_000  # 3,000 x 3,000 (150 m at 0.05 m): larger worlds get coarser cells
+BLOCK_CELLS = 32  # the geoms in reach of a laser are counted on blocks of this many cells a side
 WEDGE_BEAMS = 8  # neighbouring beams walked as one wedge while none of them meets a wall
 JUMP_MIN_CELLS = 1.0  # a jump restarts the traversal: shorter ones cost more than the steps they save
 VERTICAL_COS = 1.0 - 1e-9  # a box whose z axis is this close to world z has a vertical footprint
@@ -52,13 +61,14 @@ class RayCulling:
     the grid's corner in the world; a map world's is its map's, so its walls fill whole cells)."""
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, frame, cullable: np.ndarray,
-                 opaque: np.ndarray, hidden_group: int):
+                 opaque: np.ndarray, hidden_group: int, minimum_geoms: int):
         ox, oy, yaw, resolution = (float(value) for value in frame)
         self.origin = np.array([ox, oy])
         self.cos_yaw, self.sin_yaw = math.cos(yaw), math.sin(yaw)
         self.inv_resolution = 1.0 / resolution
         self.cullable = np.flatnonzero(cullable).astype(np.int32)
         self.hidden_group = int(hidden_group)
+        self.minimum_geoms = int(minimum_geoms)
         self.groups = model.geom_group  # a view of the model's array: written in place
         self.saved = np.zeros(len(self.cullable), dtype=np.int32)
         self.seen = np.zeros(model.ngeom, dtype=np.int32)
@@ -97,49 +107,74 @@ class RayCulling:
         # occupied cell: the distance between centres less a diagonal (both cells' half diagonals)
         clearance = ndimage.distance_transform_edt(~occupied) - math.sqrt(2.0) - 1e-6
         self.clearance = np.where(clearance >= JUMP_MIN_CELLS, np.minimum(clearance, 255), 0).astype(np.uint8)
-        reach = float(model.geom_rbound[self.cullable].max()) if len(self.cullable) else 0.0
+        radius = model.geom_rbound[self.cullable]
+        self.big = self.cullable[radius > BIG_GEOM_M]
+        reach = float(radius[radius <= BIG_GEOM_M].max()) if np.any(radius <= BIG_GEOM_M) else 0.0
         self.walk_beyond_m = 2.0 * reach + 2.0 * resolution
         self.last_candidates = 0
+        # where fewer than ``minimum_geoms`` hideable geoms are in reach, a full cast is cheaper
+        # (a big building's few walls within 30 m: the beams would walk the whole range for little):
+        # their centres counted on blocks, summed over the square around the laser (a summed-area table)
+        # (the big geoms, few, left out)
+        centres = ((footprints[:, :2] + footprints[:, 2:]) / 2.0 // BLOCK_CELLS)[radius <= BIG_GEOM_M]
+        counts = np.zeros((height // BLOCK_CELLS + 2, width // BLOCK_CELLS + 2), dtype=np.int64)
+        np.add.at(counts, (centres[:, 1].astype(int) + 1, centres[:, 0].astype(int) + 1), 1)
+        self.block_sums = counts.cumsum(axis=0).cumsum(axis=1)
+        self.reach_cells = (reach + 2.0 * resolution) / resolution
+        self.culled = False  # whether the last cast was culled
 
     @classmethod
     def of(cls, model: mujoco.MjModel, data: mujoco.MjData, hidden_group: int, frame=None, opaque=None,
            minimum_geoms: int | None = None):
         """The culling of a world's static geoms, or None where a full cast is as good: too few
-        of them (below ``minimum_geoms``, default MIN_STATIC_GEOMS), no numba, or a grid too large. ``hidden_group``: a group every cast excludes (the
-        robot's), where culled geoms wait; ``opaque``: (ngeom,) bool, False for geoms a beam may
-        pass through."""
+        of them (below ``minimum_geoms``, default MIN_STATIC_GEOMS; a cast culls only where as many
+        are in reach), no numba, or a grid too large. ``hidden_group``: a group every cast excludes
+        (the robot's), where hidden geoms wait; ``opaque``: (ngeom,) bool, False for geoms a beam
+        may pass through."""
         if not compiled.AVAILABLE:
             return None
         cullable = static_geoms(model) & (model.geom_group != hidden_group)
-        if cullable.sum() < (MIN_STATIC_GEOMS if minimum_geoms is None else minimum_geoms):
+        minimum_geoms = MIN_STATIC_GEOMS if minimum_geoms is None else minimum_geoms
+        if cullable.sum() < minimum_geoms:
             return None
         opaque = np.ones(model.ngeom, dtype=bool) if opaque is None else np.asarray(opaque, dtype=bool)
         try:
             return cls(model, data, frame if frame is not None else lattice(model, data, cullable & opaque),
-                       cullable, opaque, hidden_group)
+                       cullable, opaque, hidden_group, minimum_geoms)
         except ValueError:
             return None
 
-    def cull(self, origin: np.ndarray, directions: np.ndarray, cutoff: float) -> None:
+    def cull(self, origin: np.ndarray, directions: np.ndarray, cutoff: float) -> bool:
         """Hide the static geoms no beam (``directions``: (N, 3) unit, world) from ``origin`` can
-        hit within the cutoff; the cast follows, then ``restore``."""
-        self.stamp += 1
-        if self.stamp == np.iinfo(np.int32).max:
-            self.seen[:] = 0
-            self.stamp = 1
+        hit within the cutoff; the cast follows, then ``restore``. Where fewer than
+        ``minimum_geoms`` of them lie within the cutoff's reach this hides nothing (returns False)."""
         u0 = (self.cos_yaw * (origin[0] - self.origin[0]) + self.sin_yaw * (origin[1] - self.origin[1])) \
             * self.inv_resolution - self.offset[0]
         v0 = (-self.sin_yaw * (origin[0] - self.origin[0]) + self.cos_yaw * (origin[1] - self.origin[1])) \
             * self.inv_resolution - self.offset[1]
+        self.stamp += 1
+        if self.stamp == np.iinfo(np.int32).max:
+            self.seen[:] = 0
+            self.stamp = 1
         self.last_candidates = _cull(
             u0, v0, float(origin[2]), directions, self.cos_yaw, self.sin_yaw, self.inv_resolution, cutoff,
             cutoff + self.walk_beyond_m, self.width, self.height, self.clearance.reshape(-1),
             self.solid_z, self.cell_start, self.cell_entries, self.seen, self.stamp, self.groups,
-            self.cullable, self.saved, self.hidden_group, WEDGE_BEAMS)
+            self.cullable, self.saved, self.hidden_group, WEDGE_BEAMS, self.big, self.block_sums,
+            cutoff * self.inv_resolution + self.reach_cells, self.minimum_geoms)
+        self.culled = self.last_candidates >= 0
+        return self.culled
+
+    def geoms_within(self, u: float, v: float, radius_cells: float) -> int:
+        """How many hideable geoms have their centre in the blocks the square of ``radius_cells``
+        about grid cell (u, v) touches (at least those within the radius)."""
+        return _geoms_within(self.block_sums, u, v, radius_cells)
 
     def restore(self) -> None:
         """The hidden geoms' groups back (after the cast, whatever happened in it)."""
-        _restore(self.groups, self.cullable, self.saved)
+        if self.culled:
+            _restore(self.groups, self.cullable, self.saved)
+            self.culled = False
 
 
 def lattice(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray):
@@ -214,6 +249,19 @@ def _cells_of_footprints(footprints, width, height):
 
 
 @compiled.jit
+def _geoms_within(block_sums, u, v, radius_cells):
+    """The hideable geoms centred in the blocks the square of ``radius_cells`` about (u, v)
+    touches (a summed-area table of BLOCK_CELLS blocks, offset by one)."""
+    rows, cols = block_sums.shape
+    low_col = min(max(int((u - radius_cells) // BLOCK_CELLS), 0), cols - 2)
+    high_col = min(max(int((u + radius_cells) // BLOCK_CELLS) + 1, low_col + 1), cols - 1)
+    low_row = min(max(int((v - radius_cells) // BLOCK_CELLS), 0), rows - 2)
+    high_row = min(max(int((v + radius_cells) // BLOCK_CELLS) + 1, low_row + 1), rows - 1)
+    return (block_sums[high_row, high_col] - block_sums[low_row, high_col] - block_sums[high_row, low_col]
+            + block_sums[low_row, low_col])
+
+
+@compiled.jit
 def _beam_axis(du, dv):
     """0 / 1: along +u / -u, 2 / 3: along +v / -v (the major axis and its sense); -1: vertical."""
     if abs(du) < 1e-12 and abs(dv) < 1e-12:
@@ -225,7 +273,8 @@ def _beam_axis(du, dv):
 
 @compiled.jit
 def _cull(u0, v0, z0, directions, cos_yaw, sin_yaw, inv_resolution, cutoff, t_limit, width, height, clearance,
-          solid_z, cell_start, cell_entries, seen, stamp, groups, cullable, saved, hidden_group, wedge_beams):
+          solid_z, cell_start, cell_entries, seen, stamp, groups, cullable, saved, hidden_group, wedge_beams,
+          big, block_sums, reach_cells, minimum_geoms):
     """Collect the geoms of every cell a beam crosses, up to where it is inside a box, and hide the
     other cullable geoms. Beams are walked a column at a time along their major axis, a wedge of
     up to ``wedge_beams`` neighbours at once (same major axis and sense): in each column the rows
@@ -233,9 +282,14 @@ def _cull(u0, v0, z0, directions, cos_yaw, sin_yaw, inv_resolution, cutoff, t_li
     margin) are taken; the wedge ends where every such cell is inside a box at the beams' heights
     (within the cutoff), splits in two where only some are, and jumps empty stretches by the
     clearance. A single beam ends where it passes through a box's cell. The walk also ends past
-    ``t_limit`` along the beams or off the grid."""
+    ``t_limit`` along the beams or off the grid. Where fewer than ``minimum_geoms`` geoms lie
+    within ``reach_cells`` (``block_sums``) nothing is hidden and the result is -1; else the
+    number of geoms kept."""
+    if _geoms_within(block_sums, u0, v0, reach_cells) < minimum_geoms:
+        return -1
     beams = directions.shape[0]
     count = 0
+    ran_out = False
     # the cells around the laser's: it may stand on a boundary (a cast from a box's face hits it at 0)
     home_col, home_row = int(math.floor(u0)), int(math.floor(v0))
     for row in range(max(home_row - 1, 0), min(home_row + 2, height)):
@@ -314,6 +368,7 @@ def _cull(u0, v0, z0, directions, cos_yaw, sin_yaw, inv_resolution, cutoff, t_li
             near_offset, far_offset = near - m0, far - m0
             t_near = abs(near_offset) / fast  # the least along any of the beams
             if t_near > t_end:
+                ran_out = True  # past the cutoff without a stop: a big geom may be hit further on
                 break
             t_far = abs(far_offset) / slow  # the most
             corners = (near_offset * slope_low, near_offset * slope_high, far_offset * slope_low,
@@ -361,6 +416,11 @@ def _cull(u0, v0, z0, directions, cos_yaw, sin_yaw, inv_resolution, cutoff, t_li
                 top += 2
                 break
             column += step
+    if ran_out:
+        for k in range(big.shape[0]):
+            if seen[big[k]] != stamp:
+                seen[big[k]] = stamp
+                count += 1
     for k in range(cullable.shape[0]):  # ``saved`` holds each group, by position in cullable
         g = cullable[k]
         saved[k] = groups[g]

@@ -271,3 +271,39 @@ def test_a_lidar_in_a_building_scans_the_same_culled_or_not(tmp_path, mybot, mon
         world_T_laser[:3, 3] = [*world.spawn_map_T_base[:2], 0.15]
         scans[culled] = np.stack([laser.scan(data, world_T_laser) for _ in range(30)])
     np.testing.assert_array_equal(scans[True], scans[False])
+
+
+def test_a_cast_culls_only_where_enough_geoms_are_in_reach(tmp_path, mybot):
+    building = laser_cost.synthetic_building(600, seed=12)
+    world = _map_world(tmp_path, mybot, building)
+    model = world.model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    culling = ray_culling.RayCulling.of(model, data, ROBOT_GEOM_GROUP, minimum_geoms=1)
+    small = culling.cullable[model.geom_rbound[culling.cullable] <= ray_culling.BIG_GEOM_M]
+    assert 0 < len(small) < len(culling.cullable)  # the building's long walls are big
+    centres = data.geom_xpos[small, :2]
+    rng = np.random.default_rng(2)
+    for _ in range(200):  # the block count covers every small geom whose centre is within the radius
+        x, y = rng.uniform(centres.min(axis=0) - 5.0, centres.max(axis=0) + 5.0)
+        radius = rng.uniform(0.1, 20.0)
+        u = (x - culling.origin[0]) * culling.inv_resolution - culling.offset[0]
+        v = (y - culling.origin[1]) * culling.inv_resolution - culling.offset[1]
+        within = int(np.sum(np.hypot(*(centres - [x, y]).T) <= radius - 0.05))
+        counted = culling.geoms_within(u, v, radius * culling.inv_resolution)
+        assert within <= counted <= len(small)
+    # too few in reach: the cast is the full one and nothing is hidden
+    strict = ray_culling.RayCulling.of(model, data, ROBOT_GEOM_GROUP, minimum_geoms=len(culling.cullable) + 1)
+    assert strict is None
+    sparse = ray_culling.RayCulling.of(model, data, ROBOT_GEOM_GROUP, minimum_geoms=len(culling.cullable))
+    groups = model.geom_group.copy()
+    origin, directions = np.array([*centres.max(axis=0) + 40.0, 0.2]), _fan(0.0)  # far outside: few in reach
+    assert not sparse.cull(origin, directions, 3.5)
+    assert np.array_equal(model.geom_group, groups)
+    sparse.restore()
+    assert np.array_equal(model.geom_group, groups)
+    inside = np.array([*np.median(centres, axis=0), 0.2])
+    assert culling.cull(inside, directions, 30.0)
+    assert not np.array_equal(model.geom_group, groups)
+    culling.restore()
+    assert np.array_equal(model.geom_group, groups)
