@@ -14,16 +14,16 @@ static geoms cost its broad phase, not its kinematics) and the time to build the
 world, or to be refused as one.
 
 Measured here with MuJoCo 4.2.0 (2 shared cores; ``duckiesim bench``'s table, 8 poses, 5 rounds),
-scan / physics step (sleeping on: ``duckiesim.world``), the default world (20 geoms) 83 us / 7.7 us.
+scan / physics step (sleeping on: ``duckiesim.world``), the default world (20 geoms) 81 us / 7.9 us.
 The laser culls (``duckiesim.ray_culling``: each cast tests only the static geoms a beam can reach,
-the same scans to the bit) in worlds of 500 static geoms or more:
+the same scans to the bit) where 500 static geoms or more are within its reach:
 
-| geoms as boxes | culled, as the laser casts | full cast (``lidar.USE_CULLING`` off), the same process |
+| geoms as boxes | as the laser casts (bench, 2026-12-22) | full cast (``lidar.USE_CULLING`` off), one process |
 |---|---|---|
-| 250 | 103 us (1.2x) / 9.6 us, not culled | 104 us (1.2x) |
-| 1,300 | 157 us (1.9x) / 12.3 us | 176 us (2.0x) |
-| 2,800 | 166 us (2.0x) / 13.6 us | 214 us (2.4x) |
-| 10,000 | 188 us (2.3x) / 17.1 us | 307 us (3.5x) |
+| 250 | 102 us (1.2x) / 9.8 us, not culled | 101 us (1.2x) |
+| 1,300 | 147 us (1.8x) / 12.5 us | 142 us (1.8x) |
+| 2,800 | 159 us (1.96x) / 13.6 us | 187 us (2.3x) |
+| 10,000 | 195 us (2.4x) / 16.9 us | 287 us (3.5x) |
 
 (MuJoCo 4.0.1 took 5.50 ms a scan for the 2,800 boxes, 2.55 ms grouped in bodies.) A full cast
 costs ``mj_multiRay``'s pass over the geoms within its cutoff (the laser's range_max), occluded or
