@@ -19,8 +19,8 @@ import mujoco
 import numpy as np
 
 from duckiesim import laser_effects, laser_kernel
-from duckiesim.ray_culling import RayCulling
 from duckiesim.laser_effects import IDEAL, LaserEffects
+from duckiesim.ray_culling import RayCulling
 from duckiesim.scan import LaserSpec
 from duckiesim.world import ROBOT_GEOM_GROUP
 

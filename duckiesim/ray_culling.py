@@ -52,7 +52,6 @@ DEFAULT_RESOLUTION_M = 0.05  # the grid of an MJCF world (a map world's is its m
 MAX_GRID_CELLS = 9_000_000  # 3,000 x 3,000 (150 m at 0.05 m): larger worlds get coarser cells
 BLOCK_CELLS = 32  # the geoms in reach of a laser are counted on blocks of this many cells a side
 WEDGE_BEAMS = 8  # neighbouring beams walked as one wedge while none of them meets a wall
-JUMP_MIN_CELLS = 1.0  # a jump restarts the traversal: shorter ones cost more than the steps they save
 VERTICAL_COS = 1.0 - 1e-9  # a box whose z axis is this close to world z has a vertical footprint
 
 
@@ -82,44 +81,21 @@ class RayCulling:
             raise ValueError(f"{width} x {height} cells")
         self.width, self.height = width, height
         footprints = footprints - np.tile(self.offset, 2)
-        cells_of, geoms_of = _cells_of_footprints(footprints, width, height)
-        entries = self.cullable[geoms_of]
-        # a cell wholly inside an upright opaque box lists -(box number + 1) first: where a beam
-        # at the box's height stops (one array walked per cell, not three: the walk is memory-bound)
-        boxes = np.flatnonzero(solid)
-        inner = np.column_stack([np.ceil(footprints[boxes, :2] - 1e-6), np.floor(footprints[boxes, 2:] + 1e-6)])
-        filled = np.all(inner[:, 2:] > inner[:, :2], axis=1)
-        boxes, inner = boxes[filled], inner[filled]
-        solid_cells, solid_of = _cells_of_footprints(inner, width, height)
-        self.solid_z = np.vstack([z_range[boxes], np.zeros((1, 2))])
-        cells_of = np.concatenate([cells_of, solid_cells])
-        entries = np.concatenate([entries, -(solid_of + 1)])
-        order = np.lexsort((entries, cells_of))  # negative (solid) entries first in each cell
-        cells_of, entries = cells_of[order], entries[order]
-        solid_first = np.ones(len(cells_of), dtype=bool)
-        solid_first[1:] = (cells_of[1:] != cells_of[:-1]) | (entries[1:] >= 0)
-        keep = (entries >= 0) | solid_first  # one solid marker a cell
-        cells_of, entries = cells_of[keep], entries[keep]
-        self.cell_start = np.searchsorted(cells_of, np.arange(width * height + 1)).astype(np.int32)
-        self.cell_entries = entries.astype(np.int32)
+        self.cell_start, self.cell_entries, self.solid_z = _cell_lists(footprints, solid, z_range, self.cullable,
+                                                                       width, height)
         occupied = (np.diff(self.cell_start) > 0).reshape(height, width)
         # cells a beam may cross in a straight line from anywhere in the cell without touching an
         # occupied cell: the distance between centres less a diagonal (both cells' half diagonals)
         clearance = ndimage.distance_transform_edt(~occupied) - math.sqrt(2.0) - 1e-6
-        self.clearance = np.where(clearance >= JUMP_MIN_CELLS, np.minimum(clearance, 255), 0).astype(np.uint8)
+        self.clearance = np.clip(np.floor(clearance), 0, 255).astype(np.uint8)  # whole cells: a jump skips columns
         radius = model.geom_rbound[self.cullable]
         self.big = self.cullable[radius > BIG_GEOM_M]
         reach = float(radius[radius <= BIG_GEOM_M].max()) if np.any(radius <= BIG_GEOM_M) else 0.0
         self.walk_beyond_m = 2.0 * reach + 2.0 * resolution
         self.last_candidates = 0
         # where fewer than ``minimum_geoms`` hideable geoms are in reach, a full cast is cheaper
-        # (a big building's few walls within 30 m: the beams would walk the whole range for little):
-        # their centres counted on blocks, summed over the square around the laser (a summed-area table)
-        # (the big geoms, few, left out)
-        centres = ((footprints[:, :2] + footprints[:, 2:]) / 2.0 // BLOCK_CELLS)[radius <= BIG_GEOM_M]
-        counts = np.zeros((height // BLOCK_CELLS + 2, width // BLOCK_CELLS + 2), dtype=np.int64)
-        np.add.at(counts, (centres[:, 1].astype(int) + 1, centres[:, 0].astype(int) + 1), 1)
-        self.block_sums = counts.cumsum(axis=0).cumsum(axis=1)
+        # (a big building's few walls within 30 m: the beams would walk the whole range for little)
+        self.block_sums = _block_sums(footprints[radius <= BIG_GEOM_M], width, height)
         self.reach_cells = (reach + 2.0 * resolution) / resolution
         self.culled = False  # whether the last cast was culled
 
@@ -231,6 +207,39 @@ def _footprints(model, data, geoms, opaque, origin, yaw, resolution):
     z = data.geom_xpos[geoms, 2]
     z_range = np.column_stack([z - model.geom_size[geoms, 2], z + model.geom_size[geoms, 2]])
     return footprints, solid, z_range
+
+
+def _cell_lists(footprints, solid, z_range, cullable, width, height):
+    """The geoms listed in each cell (CSR: ``cell_start`` (cells + 1,), ``cell_entries``). A cell
+    wholly inside an upright opaque box lists -(box number + 1) first, the box's z range in
+    ``solid_z``: where a beam at the box's height stops (one array walked per cell, not three: the
+    walk is memory-bound)."""
+    cells_of, geoms_of = _cells_of_footprints(footprints, width, height)
+    entries = cullable[geoms_of]
+    boxes = np.flatnonzero(solid)
+    inner = np.column_stack([np.ceil(footprints[boxes, :2] - 1e-6), np.floor(footprints[boxes, 2:] + 1e-6)])
+    filled = np.all(inner[:, 2:] > inner[:, :2], axis=1)
+    boxes, inner = boxes[filled], inner[filled]
+    solid_cells, solid_of = _cells_of_footprints(inner, width, height)
+    solid_z = np.vstack([z_range[boxes], np.zeros((1, 2))])
+    cells_of = np.concatenate([cells_of, solid_cells])
+    entries = np.concatenate([entries, -(solid_of + 1)])
+    order = np.lexsort((entries, cells_of))  # negative (solid) entries first in each cell
+    cells_of, entries = cells_of[order], entries[order]
+    first = np.ones(len(cells_of), dtype=bool)
+    first[1:] = (cells_of[1:] != cells_of[:-1]) | (entries[1:] >= 0)
+    keep = (entries >= 0) | first  # one solid marker a cell
+    cells_of, entries = cells_of[keep], entries[keep]
+    cell_start = np.searchsorted(cells_of, np.arange(width * height + 1)).astype(np.int32)
+    return cell_start, entries.astype(np.int32), solid_z
+
+
+def _block_sums(footprints, width, height):
+    """A summed-area table of the footprints' centres on BLOCK_CELLS blocks (offset by one)."""
+    centres = ((footprints[:, :2] + footprints[:, 2:]) / 2.0 // BLOCK_CELLS).astype(int)
+    counts = np.zeros((height // BLOCK_CELLS + 2, width // BLOCK_CELLS + 2), dtype=np.int64)
+    np.add.at(counts, (centres[:, 1] + 1, centres[:, 0] + 1), 1)
+    return counts.cumsum(axis=0).cumsum(axis=1)
 
 
 def _cells_of_footprints(footprints, width, height):

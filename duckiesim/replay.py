@@ -392,13 +392,12 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
         tolerance = options.relations_tolerance_s
         estimate_relations = relation_errors(stamps, estimates, setup.relations, tolerance)
         metrics["relations_estimate"] = estimate_relations.summary()
-        if setup.reference is not None and setup.scored()[:count].any():
-            scored = setup.scored()[:count]
-            reference = np.array(records.map_T_base)
-            error = np.hypot(*(estimates[scored, :2] - reference[scored, :2]).T)
-            metrics.update(relations_at_far_poses(stamps[scored][error > WITHIN_M], estimate_relations))
         if setup.reference is not None:
             reference = np.array(records.map_T_base)
+            scored = setup.scored()[:count]
+            if scored.any():
+                error = np.hypot(*(estimates[scored, :2] - reference[scored, :2]).T)
+                metrics.update(relations_at_far_poses(stamps[scored][error > WITHIN_M], estimate_relations))
             have = np.isfinite(reference[:, 0])
             if have.any():  # the reference has poses at some scans only: the estimate there too, like for like
                 metrics["relations_reference"] = relation_errors(stamps[have], reference[have], setup.relations,
