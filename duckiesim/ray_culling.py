@@ -272,8 +272,9 @@ def _geoms_within(block_sums, u, v, radius_cells):
 
 @compiled.jit
 def _beam_axis(du, dv):
-    """0 / 1: along +u / -u, 2 / 3: along +v / -v (the major axis and its sense); -1: vertical."""
-    if abs(du) < 1e-12 and abs(dv) < 1e-12:
+    """0 / 1: along +u / -u, 2 / 3: along +v / -v (the major axis and its sense); -1: vertical (or
+    not a direction: a NaN from a state gone wrong; the cells around the laser are all it takes)."""
+    if not (math.isfinite(du) and math.isfinite(dv)) or (abs(du) < 1e-12 and abs(dv) < 1e-12):
         return -1
     if abs(du) >= abs(dv):
         return 0 if du > 0 else 1

@@ -307,3 +307,30 @@ def test_a_cast_culls_only_where_enough_geoms_are_in_reach(tmp_path, mybot):
     assert not np.array_equal(model.geom_group, groups)
     culling.restore()
     assert np.array_equal(model.geom_group, groups)
+
+
+def test_hostile_origins_and_directions_neither_raise_nor_leave_geoms_hidden(tmp_path, mybot):
+    world = _map_world(tmp_path, mybot, laser_cost.synthetic_building(600, seed=13))
+    model = world.model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    culling = ray_culling.RayCulling.of(model, data, ROBOT_GEOM_GROUP, minimum_geoms=1)
+    groups = model.geom_group.copy()
+    fan = _fan(0.3)
+    inside = np.array([*world.spawn_map_T_base[:2], 0.2])
+    cases = [(np.array([np.nan, 0.0, 0.2]), fan), (np.array([1e9, -1e9, 0.2]), fan),
+             (np.array([-1e300, 5.0, 0.2]), fan), (inside, np.full_like(fan, np.nan)),
+             (inside, np.full_like(fan, np.inf)), (inside, np.full_like(fan, 1e300)),
+             (inside, np.vstack([fan[:700], np.full((20, 3), np.nan)]))]
+    for origin, directions in cases:
+        culling.cull(origin, np.ascontiguousarray(directions), 30.0)
+        culling.restore()
+        assert np.array_equal(model.geom_group, groups)
+    # the finite beams of a fan with NaN ones still see what the full cast sees
+    directions = np.vstack([fan[:700], np.full((20, 3), np.nan)])
+    full = _cast(model, data, inside, fan[:700])
+    culling.cull(inside, directions, 30.0)
+    culled = _cast(model, data, inside, fan[:700])
+    culling.restore()
+    for a, b in zip(full, culled):
+        assert np.array_equal(a, b)
