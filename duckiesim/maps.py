@@ -578,27 +578,70 @@ def sample_surface_points(polygons=(), circles=(), spacing: float = 0.01) -> np.
     return np.vstack(chunks)
 
 
+NEAREST_POLYGONS = 8  # polygons measured exactly first, to bound which others can be nearer
+
+
 def signed_distance(points, polygons=(), circles=()) -> np.ndarray:
     """Distance of (N, 2) points to the nearest obstacle outline, negative inside an obstacle.
 
-    Exact outside obstacles and for obstacles that do not overlap each other.
+    Exact outside obstacles and for obstacles that do not overlap each other; ties go to the
+    first obstacle. Each point is measured against the polygons whose bounding circle can hold
+    something nearer than the NEAREST_POLYGONS nearest centres' best (a k-d tree of the centres):
+    a map world's thousands of boxes against a tour's points took 6.3 s one polygon at a time.
     """
+    from scipy.spatial import cKDTree
+
     points = np.asarray(points, dtype=float).reshape(-1, 2)
     best = np.full(len(points), np.inf)
-    for polygon in polygons:
-        corners = np.asarray(polygon, dtype=float).reshape(-1, 2)
-        starts, edges = corners, np.roll(corners, -1, axis=0) - corners
-        relative = points[:, None, :] - starts[None, :, :]                      # (N, K, 2)
-        s = np.clip((relative * edges).sum(-1) / (edges ** 2).sum(-1), 0.0, 1.0)
-        distance = np.linalg.norm(relative - s[..., None] * edges, axis=-1).min(axis=1)
-        cross = edges[None, :, 0] * relative[..., 1] - edges[None, :, 1] * relative[..., 0]
-        inside = np.all(cross > 0, axis=1) | np.all(cross < 0, axis=1)        # convex polygon
-        candidate = np.where(inside, -distance, distance)
-        best = np.where(np.abs(candidate) < np.abs(best), candidate, best)
+    polygons = [np.asarray(polygon, dtype=float).reshape(-1, 2) for polygon in polygons]
+    if polygons and len(points):
+        centres = np.array([corners.mean(axis=0) for corners in polygons])
+        radii = np.array([np.hypot(*(corners - centre).T).max() for corners, centre in zip(polygons, centres)])
+        tree = cKDTree(centres)
+        nearest = tree.query(points, k=min(NEAREST_POLYGONS, len(polygons)))[1].reshape(len(points), -1)
+        first = _polygon_distances(points, polygons, np.repeat(np.arange(len(points)), nearest.shape[1]),
+                                   nearest.ravel())
+        bound = np.nanmin(np.abs(first).reshape(len(points), -1), axis=1, initial=np.inf)
+        # a polygon nearer than ``bound`` has its centre within bound + its radius
+        reach = bound + radii.max()
+        owners, members = [], []
+        for point, found in enumerate(tree.query_ball_point(points, reach)):
+            owners.append(np.full(len(found), point))
+            members.append(np.asarray(found, dtype=np.int64))
+        owners, members = np.concatenate(owners), np.concatenate(members)
+        keep = np.hypot(*(points[owners] - centres[members]).T) - radii[members] <= bound[owners]
+        owners, members = owners[keep], members[keep]
+        candidate = _polygon_distances(points, polygons, owners, members)
+        measured = ~np.isnan(candidate)  # a degenerate polygon (a zero-length edge) is no nearer than none
+        owners, members, candidate = owners[measured], members[measured], candidate[measured]
+        order = np.lexsort((members, np.abs(candidate), owners))  # per point: the least |d|, then the first polygon
+        chosen = np.ones(len(order), dtype=bool)
+        chosen[1:] = owners[order][1:] != owners[order][:-1]
+        best[owners[order][chosen]] = candidate[order][chosen]
     for cx, cy, radius in circles:
         candidate = np.hypot(points[:, 0] - cx, points[:, 1] - cy) - radius
         best = np.where(np.abs(candidate) < np.abs(best), candidate, best)
     return best
+
+
+def _polygon_distances(points, polygons, owners, members) -> np.ndarray:
+    """Signed distance of points[owners[i]] to the outline of polygons[members[i]] (convex:
+    negative inside), pair by pair, polygons of one corner count at a time."""
+    result = np.empty(len(owners))
+    counts = np.array([len(polygon) for polygon in polygons])
+    for count in np.unique(counts[members]):
+        pairs = np.flatnonzero(counts[members] == count)
+        shape = np.stack([polygons[m] for m in np.unique(members[pairs])])
+        slot = np.searchsorted(np.unique(members[pairs]), members[pairs])
+        starts = shape[slot]                                                   # (M, K, 2)
+        edges = np.roll(starts, -1, axis=1) - starts
+        relative = points[owners[pairs]][:, None, :] - starts
+        s = np.clip((relative * edges).sum(-1) / (edges ** 2).sum(-1), 0.0, 1.0)
+        distance = np.linalg.norm(relative - s[..., None] * edges, axis=-1).min(axis=1)
+        cross = edges[..., 0] * relative[..., 1] - edges[..., 1] * relative[..., 0]
+        inside = np.all(cross > 0, axis=1) | np.all(cross < 0, axis=1)          # convex polygon
+        result[pairs] = np.where(inside, -distance, distance)
+    return result
 
 
 # --- grid geometry ---------------------------------------------------------------------------

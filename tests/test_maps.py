@@ -614,3 +614,43 @@ def test_beams_through_walls_on_a_rotated_grid():
     ranges = np.array([3.0, 4.0, 3.15, 1.5, 4.0, 4.0])
     np.testing.assert_array_equal(beams_through_walls(grid, laser, ranges, angles, margin_m=0.2),
                                   [False, True, False, False, False, True])
+
+
+def _signed_distance_one_polygon_at_a_time(points, polygons, circles):
+    """The plain loop signed_distance replaced, kept as the reference it must equal."""
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    best = np.full(len(points), np.inf)
+    for polygon in polygons:
+        corners = np.asarray(polygon, dtype=float).reshape(-1, 2)
+        starts, edges = corners, np.roll(corners, -1, axis=0) - corners
+        relative = points[:, None, :] - starts[None, :, :]
+        s = np.clip((relative * edges).sum(-1) / (edges ** 2).sum(-1), 0.0, 1.0)
+        distance = np.linalg.norm(relative - s[..., None] * edges, axis=-1).min(axis=1)
+        cross = edges[None, :, 0] * relative[..., 1] - edges[None, :, 1] * relative[..., 0]
+        inside = np.all(cross > 0, axis=1) | np.all(cross < 0, axis=1)
+        candidate = np.where(inside, -distance, distance)
+        best = np.where(np.abs(candidate) < np.abs(best), candidate, best)
+    for cx, cy, radius in circles:
+        candidate = np.hypot(points[:, 0] - cx, points[:, 1] - cy) - radius
+        best = np.where(np.abs(candidate) < np.abs(best), candidate, best)
+    return best
+
+
+def test_signed_distance_near_polygons_only_equals_one_polygon_at_a_time(monkeypatch):
+    rng = np.random.default_rng(4)
+    polygons = []
+    for k in range(300):  # boxes, triangles and hexagons, some sharing edges (ties)
+        cx, cy = rng.uniform(-10, 10, 2) if k % 7 else (float(k % 5), 0.0)
+        corners = 3 + (k % 3) * 1 + (k % 2) * 2
+        angle = rng.uniform(0, 2 * np.pi) + 2 * np.pi * np.arange(corners) / corners
+        radius = rng.uniform(0.1, 1.0) if k % 7 else 0.5
+        polygons.append(np.column_stack([cx + radius * np.cos(angle), cy + radius * np.sin(angle)]))
+    circles = [tuple(rng.uniform(-10, 10, 2)) + (float(rng.uniform(0.1, 0.5)),) for _ in range(20)]
+    points = np.vstack([rng.uniform(-12, 12, (500, 2)), np.column_stack([np.arange(6) - 0.5, np.zeros(6)])])
+    expected = _signed_distance_one_polygon_at_a_time(points, polygons, circles)
+    for nearest in (1, 8, 300):  # the bound from one polygon, from eight, from all
+        monkeypatch.setattr(maps, "NEAREST_POLYGONS", nearest)
+        np.testing.assert_array_equal(maps.signed_distance(points, polygons, circles), expected)
+        np.testing.assert_array_equal(maps.signed_distance(points, polygons, ()),
+                                      _signed_distance_one_polygon_at_a_time(points, polygons, ()))
+    assert maps.signed_distance(np.zeros((0, 2)), polygons, circles).shape == (0,)
