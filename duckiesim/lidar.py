@@ -13,6 +13,7 @@ then run as one compiled pass over the beams (``laser_kernel``), or in numpy wit
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import mujoco
@@ -28,6 +29,11 @@ NOISE_BLOCK = 64
 USE_KERNEL = laser_kernel.AVAILABLE  # (tests switch it off to check the two agree)
 USE_CULLING = True  # cast against the static geoms a beam can reach only (ray_culling; the same scans)
 TRANSPARENT_GEOM_GROUP = 4  # geoms a material makes transparent: masked out of the pass-through cast
+
+
+def _hidden(culling: RayCulling | None, origin, directions, cutoff):
+    """The context a cast runs in: the static geoms its beams cannot reach hidden, or nothing."""
+    return contextlib.nullcontext() if culling is None else culling.hidden(origin, directions, cutoff)
 
 
 class Lidar:
@@ -82,14 +88,9 @@ class Lidar:
         rotation = world_T_laser[:3, :3]
         np.matmul(self._directions_laser, rotation.T, out=self._vec.reshape(-1, 3))
         np.copyto(self._origin, world_T_laser[:3, 3])
-        if self.culling is not None:
-            self.culling.cull(self._origin, self._vec.reshape(-1, 3), self.spec.range_max)
-        try:
+        with _hidden(self.culling, self._origin, self._vec.reshape(-1, 3), self.spec.range_max):
             mujoco.mj_multiRay(self.model, data, self._origin, self._vec, self._geomgroup, True, -1,
                                self._geomid, self._dist, None, self.spec.samples, self.spec.range_max)
-        finally:
-            if self.culling is not None:
-                self.culling.restore()
         return self._dist
 
     def scan(self, data: mujoco.MjData, world_T_laser: np.ndarray) -> np.ndarray:
@@ -236,19 +237,14 @@ class _Schedule:
         geomid = np.empty(samples, dtype=np.int32)
         dist = np.empty(samples)
         normal = np.empty((samples, 3))
-        if self.culling is not None:  # both casts: the walk goes on through glass
-            self.culling.cull(self._origin, vec, spec.range_max)
-        try:
+        through = None
+        with _hidden(self.culling, self._origin, vec, spec.range_max):  # both casts: the walk goes on through glass
             mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.geomgroup, True, -1, geomid,
                                dist, normal.reshape(-1), samples, spec.range_max)
-            through = None
             if self.glass and self.surfaces.transparent[geomid].any():
                 through = (np.empty(samples, dtype=np.int32), np.empty(samples), np.empty((samples, 3)))
                 mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.through_glass, True, -1,
                                    through[0], through[1], through[2].reshape(-1), samples, spec.range_max)
-        finally:
-            if self.culling is not None:
-                self.culling.restore()
         if through is not None:
             reflects = self.rng.random(samples)  # drawn only when glass is in sight
             on_glass = self.surfaces.transparent[geomid]

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from duckiesim import limits, se2, yamlio
 from duckiesim.errors import MapError
@@ -589,8 +590,6 @@ def signed_distance(points, polygons=(), circles=()) -> np.ndarray:
     something nearer than the NEAREST_POLYGONS nearest centres' best (a k-d tree of the centres):
     a map world's thousands of boxes against a tour's points took 6.3 s one polygon at a time.
     """
-    from scipy.spatial import cKDTree
-
     points = np.asarray(points, dtype=float).reshape(-1, 2)
     best = np.full(len(points), np.inf)
     polygons = [np.asarray(polygon, dtype=float).reshape(-1, 2) for polygon in polygons]
@@ -631,9 +630,8 @@ def _polygon_distances(points, polygons, owners, members) -> np.ndarray:
     counts = np.array([len(polygon) for polygon in polygons])
     for count in np.unique(counts[members]):
         pairs = np.flatnonzero(counts[members] == count)
-        shape = np.stack([polygons[m] for m in np.unique(members[pairs])])
-        slot = np.searchsorted(np.unique(members[pairs]), members[pairs])
-        starts = shape[slot]                                                   # (M, K, 2)
+        shapes, slot = np.unique(members[pairs], return_inverse=True)
+        starts = np.stack([polygons[m] for m in shapes])[slot]                 # (M, K, 2)
         edges = np.roll(starts, -1, axis=1) - starts
         relative = points[owners[pairs]][:, None, :] - starts
         s = np.clip((relative * edges).sum(-1) / (edges ** 2).sum(-1), 0.0, 1.0)

@@ -92,12 +92,11 @@ class RayCulling:
         self.big = self.cullable[radius > BIG_GEOM_M]
         reach = float(radius[radius <= BIG_GEOM_M].max()) if np.any(radius <= BIG_GEOM_M) else 0.0
         self.walk_beyond_m = 2.0 * reach + 2.0 * resolution
-        self.last_candidates = 0
+        self.last_candidates = -1  # geoms the last cull kept; -1: it hid none
         # where fewer than ``minimum_geoms`` hideable geoms are in reach, a full cast is cheaper
         # (a big building's few walls within 30 m: the beams would walk the whole range for little)
         self.block_sums = _block_sums(footprints[radius <= BIG_GEOM_M], width, height)
         self.reach_cells = (reach + 2.0 * resolution) / resolution
-        self.culled = False  # whether the last cast was culled
 
     @classmethod
     def of(cls, model: mujoco.MjModel, data: mujoco.MjData, hidden_group: int, frame=None, opaque=None,
@@ -138,8 +137,19 @@ class RayCulling:
             self.solid_z, self.cell_start, self.cell_entries, self.seen, self.stamp, self.groups,
             self.cullable, self.saved, self.hidden_group, WEDGE_BEAMS, self.big, self.block_sums,
             cutoff * self.inv_resolution + self.reach_cells, self.minimum_geoms)
-        self.culled = self.last_candidates >= 0
-        return self.culled
+        return self.last_candidates >= 0
+
+    def hidden(self, origin: np.ndarray, directions: np.ndarray, cutoff: float) -> RayCulling:
+        """``with culling.hidden(origin, directions, cutoff): <the cast>``: ``cull``, then
+        ``restore`` however the cast ends."""
+        self.cull(origin, directions, cutoff)
+        return self
+
+    def __enter__(self) -> RayCulling:
+        return self
+
+    def __exit__(self, *failure) -> None:
+        self.restore()
 
     def geoms_within(self, u: float, v: float, radius_cells: float) -> int:
         """How many hideable geoms have their centre in the blocks the square of ``radius_cells``
@@ -148,9 +158,8 @@ class RayCulling:
 
     def restore(self) -> None:
         """The hidden geoms' groups back (after the cast, whatever happened in it)."""
-        if self.culled:
+        if self.last_candidates >= 0:  # the last cull hid some
             _restore(self.groups, self.cullable, self.saved)
-            self.culled = False
 
 
 def lattice(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray):

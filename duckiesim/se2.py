@@ -79,6 +79,11 @@ def yaw_to_quaternion(yaw) -> np.ndarray:
     return np.stack([zeros, zeros, np.sin(half), np.cos(half)], axis=-1)
 
 
+def yaw_of_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """``quaternion_to_yaw`` for one quaternion, in floats (per scan, per message: no arrays)."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
 def quaternion_to_yaw(quaternion) -> np.ndarray:
     """Yaw of (qx, qy, qz, qw) quaternions (any roll/pitch is ignored)."""
     q = np.asarray(quaternion, dtype=float)

@@ -111,7 +111,7 @@ class Simulation:
     def map_T_base(self) -> np.ndarray:
         """True planar pose of the root link (from qpos: no lag after a step)."""
         px, py, _, w, x, y, z = self.data.qpos[self._root_qpos:self._root_qpos + 7].tolist()
-        return np.array([px, py, math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))])  # se2.quaternion_to_yaw
+        return np.array([px, py, se2.yaw_of_quaternion(x, y, z, w)])
 
     def base_twist(self) -> tuple[float, float]:
         """True (v, w) of the root link in its own frame."""

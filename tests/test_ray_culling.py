@@ -49,15 +49,9 @@ def _assert_same_casts(world, poses, rng, *, tilted=True, opaque=None, cutoffs=(
         directions = _fan(rng.uniform(-math.pi, math.pi), tilt, roll)
         origin = np.array([x, y, z])
         cutoff = cutoffs[number % len(cutoffs)]  # a short-range laser's cast reports hits past its cutoff
-        full = _cast(model, data, origin, directions, cutoff)
-        culling.cull(origin, directions, cutoff)
-        try:
-            culled = _cast(model, data, origin, directions, cutoff)
-        finally:
-            culling.restore()
+        _assert_same_cast(culling, model, data, origin, directions, cutoff,
+                          f"pose {number} ({x:.3f}, {y:.3f}, {z:.3f})")
         assert np.array_equal(model.geom_group, groups)
-        for what, a, b in zip(("geoms", "distances", "normals"), full, culled):
-            assert np.array_equal(a, b), f"pose {number} ({x:.3f}, {y:.3f}, {z:.3f}): {what} differ"
         candidates.append(culling.last_candidates)
     return culling, candidates
 
@@ -71,6 +65,24 @@ def _free_points(grid, count, rng):
 
 def _map_world(tmp_path, mybot, grid, name="building", **changes):
     return build_world(mybot, save_map(grid, tmp_path / name), **changes)
+
+
+def _mjcf_world(tmp_path, mybot, name, geoms):
+    """A world of ``geoms`` (MJCF lines) on a floor, the robot spawned at the origin."""
+    path = tmp_path / f"{name}.xml"
+    path.write_text('<mujoco><worldbody><geom name="floor" type="plane" size="20 20 0.1"/>'
+                    + "".join(geoms) + '<site name="spawn" pos="0 0 0"/></worldbody></mujoco>')
+    return build_world(mybot, path)
+
+
+def _assert_same_cast(culling, model, data, origin, directions, cutoff=30.0, context=""):
+    """One culled cast against the full one: the same geoms, distances and normals. Returns the full cast."""
+    full = _cast(model, data, origin, directions, cutoff)
+    with culling.hidden(origin, directions, cutoff):
+        culled = _cast(model, data, origin, directions, cutoff)
+    for what, a, b in zip(("geoms", "distances", "normals"), full, culled):
+        assert np.array_equal(a, b), f"{context}: {what} differ"
+    return full
 
 
 @pytest.mark.parametrize("origin", [(0.0, 0.0, 0.0), (-3.137, 2.021, 0.0), (1.5, -2.25, 0.6)])
@@ -122,12 +134,7 @@ def test_beams_from_outside_the_walls_and_along_grid_lines(tmp_path, mybot):
         origin = np.array([x, y, 0.2])
         for angle in angles:  # one beam a cast: no other beam's walk can make up for this one's
             direction = np.array([[math.cos(angle), math.sin(angle), 0.0]])
-            full = _cast(model, data, origin, direction)
-            culling.cull(origin, direction, 30.0)
-            culled = _cast(model, data, origin, direction)
-            culling.restore()
-            for a, b in zip(full, culled):
-                assert np.array_equal(a, b), (x, y, math.degrees(angle))
+            _assert_same_cast(culling, model, data, origin, direction, context=f"{x}, {y}, {math.degrees(angle)} deg")
 
 
 def test_beams_over_low_walls_reach_taller_things_behind(tmp_path, mybot):
@@ -143,10 +150,7 @@ def test_beams_over_low_walls_reach_taller_things_behind(tmp_path, mybot):
         height = 0.5 if tall else 0.1
         lines.append(f'<geom name="w{k}" type="box" pos="{i * 0.1 + 0.05} {j * 0.1 + 0.05} {height}" '
                      f'size="{0.05 * rng.integers(1, 4)} 0.05 {height}"/>')
-    path = tmp_path / "low.xml"
-    path.write_text('<mujoco><worldbody><geom name="floor" type="plane" size="20 20 0.1"/>'
-                    + "".join(lines) + '<site name="spawn" pos="0 0 0"/></worldbody></mujoco>')
-    world = build_world(mybot, path)
+    world = _mjcf_world(tmp_path, mybot, "low", lines)
     model = world.model
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -155,12 +159,7 @@ def test_beams_over_low_walls_reach_taller_things_behind(tmp_path, mybot):
     for number in range(12):
         origin = np.array([*rng.uniform(-1.0, 1.0, 2), 0.3 if number % 2 else 0.15])
         directions = _fan(rng.uniform(-math.pi, math.pi), tilt=rng.normal(0.0, 0.05))
-        full = _cast(model, data, origin, directions)
-        culling.cull(origin, directions, 30.0)
-        culled = _cast(model, data, origin, directions)
-        culling.restore()
-        for a, b in zip(full, culled):
-            assert np.array_equal(a, b)
+        full = _assert_same_cast(culling, model, data, origin, directions, context=f"pose {number}")
         over += int(np.sum(data.geom_xpos[full[0][full[0] >= 0], 2] > 0.3))
     assert over > 100  # beams that passed over low boxes to hit tall ones
 
@@ -201,10 +200,7 @@ def test_an_mjcf_world_of_loose_boxes(tmp_path, mybot):
         else:
             lines.append(f'<geom name="s{k}" type="sphere" pos="{x} {y} {rng.uniform(0.1, 0.5)}" '
                          f'size="{rng.uniform(0.05, 0.3)}"/>')
-    path = tmp_path / "boxes.xml"
-    path.write_text('<mujoco><worldbody><geom name="floor" type="plane" size="20 20 0.1"/>'
-                    + "".join(lines) + '<site name="spawn" pos="0 0 0"/></worldbody></mujoco>')
-    world = build_world(mybot, path)
+    world = _mjcf_world(tmp_path, mybot, "boxes", lines)
     points = rng.uniform(-10, 10, (25, 2))
     _assert_same_casts(world, points, rng)
 
@@ -327,10 +323,8 @@ def test_hostile_origins_and_directions_neither_raise_nor_leave_geoms_hidden(tmp
         culling.restore()
         assert np.array_equal(model.geom_group, groups)
     # the finite beams of a fan with NaN ones still see what the full cast sees
-    directions = np.vstack([fan[:700], np.full((20, 3), np.nan)])
     full = _cast(model, data, inside, fan[:700])
-    culling.cull(inside, directions, 30.0)
-    culled = _cast(model, data, inside, fan[:700])
-    culling.restore()
+    with culling.hidden(inside, np.vstack([fan[:700], np.full((20, 3), np.nan)]), 30.0):
+        culled = _cast(model, data, inside, fan[:700])
     for a, b in zip(full, culled):
         assert np.array_equal(a, b)

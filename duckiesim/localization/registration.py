@@ -392,7 +392,8 @@ class ScanToMapRegistration:
         self._meat_extra_weights = pad(weights[:, 1:])
         self._meat_size = self._num_groups if shared else count
         self._meat_columns = columns
-        self._meat_buffer = self._meat_touched = None  # the compiled meat's sums, made at first use
+        # the compiled meat's sums and their marks, made at first use
+        self._meat_buffer = self._meat_touched = self._meat_touched_rows = None
 
     def register(self, points_laser: np.ndarray, map_T_laser_guess, guess_cov=None) -> RegistrationResult:
         """Register one scan (N, 2) in the laser frame, starting from map_T_laser_guess (3,)."""

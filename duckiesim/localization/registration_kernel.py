@@ -24,10 +24,10 @@ __all__ = ["AVAILABLE", "valid_points", "refine", "covariance", "warm_up", "FLOA
 
 # the per-point work arrays ``refine`` fills: floats (FLOAT_ROWS, n) and flags (FLAG_ROWS, n)
 JACOBIANS = slice(0, 6)  # J (0-2) and the tangent's (3-5): the normal and tangent gathered, the yaw rows filled
-RESIDUAL, RANGE_VARIANCE, SIGMA2, MOVED = 11, 12, 13, 14  # (rows 6-10 unused)  # MOVED: the residuals a short step moves to
-WEIGHTED = slice(15, 18)  # J / sigma^2 where used, else 0
+RESIDUAL, RANGE_VARIANCE, SIGMA2, MOVED = 6, 7, 8, 9  # MOVED: the residuals a short step moves to
+WEIGHTED = slice(10, 13)  # J / sigma^2 where used, else 0
 _W0 = WEIGHTED.start
-FLOAT_ROWS = 18
+FLOAT_ROWS = 13
 MATCHED, IS_LINE, STEEP, INLIER, USE = range(5)
 FLAG_ROWS = 5
 # ``refine``'s settings vector, in this order (``registration`` builds it once per map)

@@ -76,11 +76,6 @@ def _listing(topics: dict) -> str:
     return ", ".join(f"{name} ({info.msgtype})" for name, info in sorted(topics.items())) or "none"
 
 
-def _yaw(x: float, y: float, z: float, w: float) -> float:
-    """As ``se2.quaternion_to_yaw``, for one quaternion (math, not numpy: called per message)."""
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def _quaternion_matrix(q) -> np.ndarray:
     x, y, z, w = q
     norm = math.sqrt(x * x + y * y + z * z + w * w) or 1.0
@@ -156,7 +151,7 @@ class _TfTree:
         if static:
             self.static.add(child)
         stamp, _ = _stamp_ns(transform.header, bag_time)
-        self.samples[child].append((stamp, t.x, t.y, _yaw(*quaternion)))
+        self.samples[child].append((stamp, t.x, t.y, se2.yaw_of_quaternion(*quaternion)))
 
     def frames(self) -> set[str]:
         return set(self.parent) | set(self.parent.values())
@@ -306,7 +301,7 @@ def _collect(path: Path, reader, data: _Collected, topics: set, scan_topic: str 
             pose = message.pose.pose
             q = pose.orientation
             data.odom_stamps.append(stamp)
-            data.odom_poses.append((pose.position.x, pose.position.y, _yaw(q.x, q.y, q.z, q.w)))
+            data.odom_poses.append((pose.position.x, pose.position.y, se2.yaw_of_quaternion(q.x, q.y, q.z, q.w)))
             twist = message.twist.twist
             data.odom_twists.append((twist.linear.x, twist.angular.z))
             if data.odom_frames is None:
