@@ -17,7 +17,7 @@ import numpy as np
 from duckiesim.compiled import AVAILABLE
 from duckiesim.compiled import jit as _jit
 
-__all__ = ["AVAILABLE", "directions", "ideal_scan", "point_velocity", "scan", "settings", "SETTINGS"]
+__all__ = ["AVAILABLE", "cast_frame", "directions", "ideal_scan", "point_velocity", "scan", "settings", "SETTINGS"]
 
 
 @_jit
@@ -36,6 +36,32 @@ def directions(cos_angles, sin_angles, offsets, yaw_rate, jitter_draws, jitter, 
         out[i, 0] = rotation[0, 0] * c + rotation[0, 1] * s
         out[i, 1] = rotation[1, 0] * c + rotation[1, 1] * s
         out[i, 2] = rotation[2, 0] * c + rotation[2, 1] * s
+
+
+@_jit
+def cast_frame(xmat, xpos, cvel, subtree_com, body, tree_root, base_T_laser, cos_angles, sin_angles, offsets,
+               jitter_draws, jitter, swept, origin, vec, velocity):
+    """One cast's frame from MuJoCo's state, in one call (a swept cast's Python bookkeeping cost as
+    much as its cast's normals): the laser's origin (``origin``) from the body's pose (``xmat``,
+    ``xpos`` rows ``body``) and ``base_T_laser``; the beams' world directions (``vec``, as
+    ``directions``: turned by the body's yaw rate if ``swept``); and, if ``swept``, the laser's world
+    velocity (``velocity``, as ``point_velocity``, the lever from ``subtree_com[tree_root]``)."""
+    rotation = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            rotation[i, j] = (xmat[body, 3 * i] * base_T_laser[0, j] + xmat[body, 3 * i + 1] * base_T_laser[1, j]
+                              + xmat[body, 3 * i + 2] * base_T_laser[2, j])
+        origin[i] = (xmat[body, 3 * i] * base_T_laser[0, 3] + xmat[body, 3 * i + 1] * base_T_laser[1, 3]
+                     + xmat[body, 3 * i + 2] * base_T_laser[2, 3] + xpos[body, i])
+    yaw_rate = cvel[body, 2] if swept else 0.0  # world z: the laser's yaw rate is the base's (a planar laser)
+    directions(cos_angles, sin_angles, offsets, yaw_rate, jitter_draws, jitter, rotation, vec)
+    if swept:
+        lever = np.empty(3)
+        for i in range(3):
+            lever[i] = origin[i] - subtree_com[tree_root, i]
+        point_velocity(cvel[body], lever, velocity)
+    else:
+        velocity[:] = 0.0
 
 
 @_jit
@@ -89,6 +115,9 @@ def scan(dist, geomid, normal, vec, offsets, velocity, reflectivity, dropout, se
                             setting[14], setting[15] > 0.0, setting[16] > 0.0)
     true, ranges = work[0], work[1]
     count = len(dist)
+    # (d / reach)^2 below this (reach at reflectivity 0.1 and normal incidence 1) is certainly seen: the
+    # ramp's top is at d / reach = 1 - softness; 0.999 keeps rounding on the side of the exact formula
+    sure_squared = 0.999 * (detection_range * max(1.0 - softness, 0.0)) ** 2
     for i in range(count):
         d = dist[i]
         facing = normal[i, 0] * vec[i, 0] + normal[i, 1] * vec[i, 1] + normal[i, 2] * vec[i, 2]
@@ -110,8 +139,11 @@ def scan(dist, geomid, normal, vec, offsets, velocity, reflectivity, dropout, se
         if detection_range > 0.0:
             g = geomid[i]
             surface = reflectivity[g if g >= 0 else len(reflectivity) - 1]
-            reach = math.sqrt(surface * cos * (1.0 / reference_reflectivity)) * detection_range
-            seen = min(max(0.5 - (d / reach - 1.0) * (0.5 / softness), 0.0), 1.0)
+            if d * d * reference_reflectivity < surface * cos * sure_squared:
+                seen = 1.0  # well inside its reach, at the ramp's top: no square root and division
+            else:
+                reach = math.sqrt(surface * cos * (1.0 / reference_reflectivity)) * detection_range
+                seen = min(max(0.5 - (d / reach - 1.0) * (0.5 / softness), 0.0), 1.0)
             keep = seen if not lossy else keep * seen
             lossy = True
         if use_dropout:

@@ -190,6 +190,7 @@ class _Schedule:
         self.compiled = USE_KERNEL  # the effects as one compiled pass (laser_kernel), else numpy
         self._tree_root = int(model.body_rootid[root_body]) if root_body >= 0 else 0
         self._lever = np.zeros(3)
+        self._free: list[tuple] = []  # cast buffers of delivered scans
         self._work = np.empty((2, spec.samples))
         self._hit = np.empty(spec.samples, dtype=bool)
         self._settings = laser_kernel.settings(
@@ -213,30 +214,39 @@ class _Schedule:
         elif not early and due >= 1:
             self.pending[due] = self._cast(data)
 
+    def _buffers(self) -> tuple:
+        """(dist, geomid, normal, vec, velocity) arrays for one cast: a delivered scan's, reused."""
+        if self._free:
+            return self._free.pop()
+        samples = self.spec.samples
+        return (np.empty(samples), np.empty(samples, dtype=np.int32), np.empty((samples, 3)), np.empty((samples, 3)),
+                np.zeros(3))
+
     def _cast(self, data) -> tuple:
         """(dist, geomid, normal, vec, velocity) of one cast: what ``deliver`` makes the scan of."""
         spec, samples = self.spec, self.spec.samples
-        world_T_base = self._world_T_base
-        world_T_base[:3, :3] = data.xmat[self.root_body].reshape(3, 3)
-        world_T_base[:3, 3] = data.xpos[self.root_body]
-        world_T_laser = world_T_base @ self.base_T_laser
-        self._origin[:] = world_T_laser[:3, 3]
-        yaw_rate = float(data.cvel[self.root_body][2]) if self.swept else 0.0  # world z, at this state
+        dist, geomid, normal, vec, velocity = cast = self._buffers()
         jitter = self._draws.next_jitter() if self.jitter else self._no_jitter
-        rotation = world_T_laser[:3, :3]  # the laser's yaw rate is the base's: a planar laser
         if self.compiled:
-            vec = np.empty((samples, 3))
-            laser_kernel.directions(self._cos, self._sin, self.offsets, yaw_rate, jitter, self.jitter, rotation, vec)
+            laser_kernel.cast_frame(data.xmat, data.xpos, data.cvel, data.subtree_com, self.root_body, self._tree_root,
+                                    self.base_T_laser, self._cos, self._sin, self.offsets, jitter, self.jitter,
+                                    self.swept, self._origin, vec, velocity)
         else:
+            world_T_base = self._world_T_base
+            world_T_base[:3, :3] = data.xmat[self.root_body].reshape(3, 3)
+            world_T_base[:3, 3] = data.xpos[self.root_body]
+            world_T_laser = world_T_base @ self.base_T_laser
+            self._origin[:] = world_T_laser[:3, 3]
+            yaw_rate = float(data.cvel[self.root_body][2]) if self.swept else 0.0  # world z, at this state
             local = self._local
             if self.jitter or yaw_rate:
                 angles = self.angles + yaw_rate * self.offsets + jitter * self.jitter
                 np.cos(angles, out=local[:, 0])
                 np.sin(angles, out=local[:, 1])
-            vec = local @ rotation.T
-        geomid = np.empty(samples, dtype=np.int32)
-        dist = np.empty(samples)
-        normal = np.empty((samples, 3))
+            np.matmul(local, world_T_laser[:3, :3].T, out=vec)  # the laser's yaw rate is the base's: planar
+            if self.swept:
+                np.subtract(self._origin, data.subtree_com[self._tree_root], out=self._lever)
+                laser_kernel.point_velocity(data.cvel[self.root_body], self._lever, velocity)
         through = None
         with _hidden(self.culling, self._origin, vec, spec.range_max):  # both casts: the walk goes on through glass
             mujoco.mj_multiRay(self.model, data, self._origin, vec.reshape(-1), self.geomgroup, True, -1, geomid,
@@ -251,11 +261,7 @@ class _Schedule:
             specular = np.abs(np.einsum("ij,ij->i", normal, vec)) > np.cos(np.radians(laser_effects.SPECULAR_DEG))
             passes = on_glass & ~(specular & (reflects < self.surfaces.reflectivity[geomid]))
             geomid[passes], dist[passes], normal[passes] = through[0][passes], through[1][passes], through[2][passes]
-        velocity = np.zeros(3)
-        if self.swept:
-            np.subtract(self._origin, data.subtree_com[self._tree_root], out=self._lever)
-            laser_kernel.point_velocity(data.cvel[self.root_body], self._lever, velocity)
-        return dist, geomid, normal, vec, velocity
+        return cast
 
     def deliver(self, scan_index: int) -> np.ndarray:
         cast = self.pending.pop(scan_index, None)
@@ -269,6 +275,7 @@ class _Schedule:
             out = np.empty(spec.samples, dtype=np.float32)
             laser_kernel.scan(dist, geomid, normal, vec, self.offsets, velocity, self.surfaces.reflectivity,
                               self.surfaces.dropout, self._settings, *draws, self._work, self._hit, out)
+            self._free.append(cast)
             return out
         facing = np.einsum("ij,ij->i", normal, vec)  # cos of the incidence, negative (the normal faces the beam)
         if self.swept:
@@ -280,6 +287,7 @@ class _Schedule:
             dist = dist - along * (dist >= 0.0)  # r' = r - (n . travel) / (n . u)
         ranges = laser_effects.returns(dist, np.abs(facing), geomid, self.surfaces, effects, spec.noise_stddev,
                                        spec.noise_mean, draws)
+        self._free.append(cast)
         lost = ~(ranges >= 0.0)  # NaN (lost) and -1 (no hit)
         if spec.range_resolution > 0:
             ranges = np.rint(ranges / spec.range_resolution) * spec.range_resolution

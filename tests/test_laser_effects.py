@@ -326,3 +326,42 @@ def test_the_compiled_ideal_scan_is_the_numpy_one(mybot, monkeypatch, resolution
     if resolution:
         finite = scans[True][np.isfinite(scans[True])]
         np.testing.assert_allclose(finite / resolution, np.rint(finite / resolution), atol=1e-4)
+
+
+def test_the_compiled_detection_ramp_is_the_formula_at_its_top():
+    """Returns just inside and just beyond the distance where detection starts to fade (the compiled
+    pass skips the square root below it): lost exactly where laser_effects' formula says, with a
+    draw that loses any return seen with a probability under 1."""
+    from duckiesim import laser_kernel
+
+    if not laser_kernel.AVAILABLE:
+        pytest.skip("numba is not installed: the numpy path is the only one")
+    rng = np.random.default_rng(3)
+    beams, detection_range = 4000, 7.0
+    reflectivity = np.array([0.02, 0.1, 0.35, 1.0, 0.1])  # the last: geom -1's default surface
+    geomid = rng.integers(-1, 4, beams).astype(np.int32)
+    incidence = rng.uniform(0.0, 1.4, beams)
+    vec = np.column_stack([np.ones(beams), np.zeros(beams), np.zeros(beams)])
+    normal = np.column_stack([-np.cos(incidence), np.sin(incidence), np.zeros(beams)])
+    cos = np.maximum(np.cos(incidence), 1e-3)
+    ramp_top = (np.sqrt(reflectivity[geomid] * cos / le.REFERENCE_REFLECTIVITY) * detection_range
+                * (1.0 - le.DETECTION_SOFTNESS))
+    dist = ramp_top * (1.0 + rng.choice([-1, 1], beams) * 10.0 ** rng.uniform(-15, -3, beams))
+    lose = np.full(beams, np.nextafter(1.0, 0.0))
+    noise, odd = np.zeros(beams), np.full(beams, 0.5)
+    setting = laser_kernel.settings(
+        noise_stddev=0.0, noise_mean=0.0, range_noise_per_m=0.0, incidence_noise=0.0, fade_cos=0.0,
+        detection_range=detection_range, softness=le.DETECTION_SOFTNESS, reference_reflectivity=le.REFERENCE_REFLECTIVITY,
+        short_share=0.0, mixed_share=0.0, mixed_edge=0.3, resolution=0.0, range_min=0.0, range_max=100.0,
+        no_return=np.inf, swept=False, use_dropout=False)
+    out = np.empty(beams, dtype=np.float32)
+    laser_kernel.scan(dist, geomid, normal, vec, np.zeros(beams), np.zeros(3), reflectivity, np.zeros(5), setting,
+                      noise, lose, odd, np.empty((2, beams)), np.empty(beams, dtype=bool), out)
+    effects = le.LaserEffects(detection_range_10pct_m=detection_range)
+    surfaces = le.SurfaceTable.of(["a", "b", "c", "d"], effects)
+    surfaces.reflectivity[:] = reflectivity
+    expected = le.returns(dist, cos, geomid, surfaces, effects, 0.0, 0.0, (noise, lose, odd))
+    lost = np.isnan(expected)
+    assert 0.2 < lost.mean() < 0.8  # both sides of the ramp's top are tried
+    np.testing.assert_array_equal(np.isposinf(out), lost)
+    np.testing.assert_allclose(out[~lost], dist[~lost].astype(np.float32))
