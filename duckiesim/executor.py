@@ -452,11 +452,20 @@ def _check_reachable(address: str | None) -> None:
         raise ConfigError(f"--ray {address}: cannot reach a Ray cluster ({error.strerror or error})") from None
 
 
+MAP_SETTING = {"replay": "map", "run": "world"}  # where a task names a map this experiment built
+
+
+def _built_map(task: Task) -> str | None:
+    setting = MAP_SETTING.get(task.kind)
+    return getattr(task.config, setting) if setting and task.config is not None else None
+
+
 def _attachments(task: Task) -> dict[str, bytes]:
-    """A replay's map built by this experiment: its files go along (the node may not share --out)."""
-    if task.kind != "replay" or task.config.map is None:
+    """A replay's map (a run's world) built by this experiment: its files go along (the node may
+    not share --out)."""
+    if _built_map(task) is None:
         return {}
-    yaml_path = Path(task.config.map)
+    yaml_path = Path(_built_map(task))
     if not (yaml_path.parent.name == "maps" and yaml_path.with_name(yaml_path.stem + MAP_MARKER_SUFFIX).exists()):
         return {}
     return {path.name: path.read_bytes() for path in yaml_path.parent.glob(yaml_path.stem + ".*")
@@ -468,13 +477,13 @@ def _on_ray_node(task: Task, attachments: dict[str, bytes]) -> tuple[Outcome, di
     with tempfile.TemporaryDirectory(prefix="duckiesim-ray-") as scratch:
         scratch = Path(scratch)
         local = scratch / "task" / task.folder.name
-        driver_map = task.config.map if task.config is not None else None
+        driver_map, setting = _built_map(task), MAP_SETTING.get(task.kind)
         if attachments:
             maps = scratch / "maps"
             maps.mkdir()
             for name, payload in attachments.items():
                 (maps / name).write_bytes(payload)
-            config = dataclasses.replace(task.config, map=str(maps / Path(task.config.map).name))
+            config = dataclasses.replace(task.config, **{setting: str(maps / Path(driver_map).name)})
             task = dataclasses.replace(task, config=config)
         original = task.folder
         outcome = _execute(dataclasses.replace(task, folder=local))
@@ -482,7 +491,7 @@ def _on_ray_node(task: Task, attachments: dict[str, bytes]) -> tuple[Outcome, di
             import yaml
 
             resolved = yaml.safe_load((local / "config.yaml").read_text())
-            outputs.write_yaml(local / "config.yaml", {**resolved, "map": driver_map})
+            outputs.write_yaml(local / "config.yaml", {**resolved, setting: driver_map})
         root = local.parent if task.kind == "map" else local
         prefix = local.name if task.kind == "map" else ""
         files = {str(path.relative_to(root)): path.read_bytes() for path in sorted(root.rglob("*"))

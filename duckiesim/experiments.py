@@ -17,6 +17,14 @@ into ``OUT/<scenario>/maps/`` before the first replay and shared by every varian
 same. A variant's ``map`` replaces the shared one whole (other mappings merge key by key). Relative
 paths name files of the repository checkout (``data/...``; the recorded data do not ship with an
 installed package). A replay is deterministic per seed; ``seeds`` defaults to ``[0]``.
+
+A scenario may have both ``run`` and ``replay`` (the simulation set beside the real log): each
+variant then sets one of them. A simulated run's ``world`` may be a map built from a log as above
+(``{from_log: ..., poses: ...}``: the real place as a world), and its files (``world``, ``map``,
+``robot``, ``trajectory``, ``packages``) given as relative paths with a ``/`` name files of the
+checkout too. ``compare: {real: PREFIX, simulated: PREFIX, metrics: {REAL_COLUMN: SIM_COLUMN},
+tolerance: 0.3}`` sets each variant ``simulated/NAME`` beside ``real/NAME``: the relative difference
+of each pair of columns' means, and whether it lies within the tolerance (summary ``comparison``).
 """
 
 from __future__ import annotations
@@ -36,7 +44,8 @@ from duckiesim.errors import ConfigError, DuckiesimError
 from duckiesim.localization import registry
 from duckiesim.sweep import mean_std_ci95, parse_sweep
 
-SCENARIO_KEYS = {"description", "run", "replay", "seeds", "variants", "columns", "isolate", "sweep"}
+SCENARIO_KEYS = {"description", "run", "replay", "seeds", "variants", "columns", "isolate", "sweep", "compare"}
+COMPARE_KEYS = ("real", "simulated", "metrics", "tolerance")
 VARIANT_KEYS = {"name", "run", "replay"}
 SUMMARY_COLUMNS = ("ate_rmse_m", "ate_max_m", "yaw_rmse_deg", "nees_mean", "nees_frac_below_chi2_99",
                    "corrections_applied", "corrections_rejected", "corrections_skipped", "realtime_factor")
@@ -48,6 +57,11 @@ CPU_COLUMNS = ("localizer_cpu_ms_median", "localizer_cpu_ms_p95", "localizer_cpu
 HEALTH_COLUMNS = ("health_tracking_s", "health_uncertain_s", "health_lost_s", "odometry_drift_fraction",
                   "odometry_drift_m", "odometry_drift_yaw_deg", "collisions", "collision_s",
                   "first_collision_s")
+# a run along a recorded path, scored at the recording's instants (metrics.recorded_path_metrics)
+PATH_COLUMNS = ("path_scored_poses", "path_ate_median_m", "path_within_10cm_share", "path_beyond_30cm",
+                "path_yaw_rmse_deg", "path_ate_median_with_reference_error_m",
+                "path_within_10cm_with_reference_error_share")
+RUN_COLUMNS = SUMMARY_COLUMNS + KIDNAP_COLUMNS + CPU_COLUMNS + HEALTH_COLUMNS + PATH_COLUMNS
 NEVER_COLUMNS = ("kidnap_noticed_after_s", "kidnap_recovered_after_s", "localized_after_s")
 # a replay's metrics (replay.summarize_replay); relations_* flatten its relations_estimate
 RELATION_COLUMNS = {"relations_used": "relations_used",
@@ -79,6 +93,7 @@ class Run:
     config: RunConfig
     replay: object | None = None  # a replay's replay.ReplayOptions (its config: the localizer's settings)
     log_map: str | None = None  # a replay in a map the scenario builds: its name (Scenario.log_maps)
+    log_world: str | None = None  # a simulated run in a world of a map the scenario builds: its name
     base_variant: str | None = None  # in a sweep: the variant of the file (``variant`` adds the cell)
     cell: object = None  # in a sweep: its sweep.Cell
 
@@ -100,10 +115,11 @@ class Scenario:
     runs: tuple[Run, ...]
     columns: tuple[str, ...] = SUMMARY_COLUMNS
     isolate: bool = False  # each run in a fresh process: its peak memory is its own (peak_rss_mb)
-    kind: str = "run"  # run | replay
+    kind: str = "run"  # run | replay | mixed (both: each variant one)
     log_maps: tuple[LogMap, ...] = ()
     files: tuple[tuple[str, str, str], ...] = ()  # a replay scenario's inputs: (where, as written, resolved)
     sweep: object = None  # sweep.Sweep, or None
+    compare: dict | None = None  # {real, simulated, metrics, tolerance} (module docstring)
 
 
 # A variant's name is its folder below the scenario's (``/`` groups, as ``default/ekf-icp``):
@@ -143,11 +159,18 @@ def check_scenario(scenario: "Scenario", out: Path | None = None) -> None:
         for log_map in scenario.log_maps:  # the maps from logs: OUT/<scenario>/maps/<name>.*
             paths.check_prefix(folder / MAPS_FOLDER / log_map.name,
                                (".pgm", ".yaml", ".tum", ".json", ".config.yaml"), "--out")
-    if scenario.kind == "replay":
+    for where, written, resolved in scenario.files:
+        if not Path(resolved).exists():
+            raise _data_file_missing(f"{scenario.path}: {where}", written, resolved)
+    if scenario.kind != "run":
         _check_replays(scenario)
-        return
     checked = set()
     for run in scenario.runs:
+        if run.replay is not None:
+            continue
+        if run.log_world is not None:  # its world is built later: what can be read now is
+            _check_in_a_log_world(scenario, run)
+            continue
         key = repr(configuration.to_dict(dataclasses.replace(run.config, seed=0)))
         if key in checked and not run.config.random_start:
             continue
@@ -170,9 +193,6 @@ def _check_replays(scenario: "Scenario") -> None:
     from duckiesim.relations import load_relations
     from duckiesim.runner import localizer_settings
 
-    for where, written, resolved in scenario.files:
-        if not Path(resolved).exists():
-            raise _data_file_missing(f"{scenario.path}: {where}", written, resolved)
     logs, references, matches, others = {}, {}, {}, {}
 
     def log_of(source: str, log_options: dict):
@@ -214,6 +234,8 @@ def _check_replays(scenario: "Scenario") -> None:
         except DuckiesimError as error:
             raise type(error)(f"{scenario.path}: map {log_map.name} (from_log {options.source}): {error}") from None
     for run in scenario.runs:
+        if run.replay is None:
+            continue
         options, config = run.replay, run.config
         try:
             inputs(options, options.reference, "reference")
@@ -222,6 +244,23 @@ def _check_replays(scenario: "Scenario") -> None:
             localizer_settings(config, registry.factory(config.localizer))
         except DuckiesimError as error:
             raise type(error)(f"{scenario.path}: variant {run.variant!r}, seed {run.seed}: {error}") from None
+
+
+def _check_in_a_log_world(scenario: "Scenario", run: Run) -> None:
+    """A simulated run in a world the scenario builds from a log: its robot, its recorded path and
+    its localizer's settings (the world itself is checked as it is built)."""
+    from duckiesim.robot import load_robot
+    from duckiesim.runner import localizer_settings
+    from duckiesim.trajectories import recorded_path
+
+    config = run.config
+    try:
+        load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()}, config.laser)
+        if Path(config.trajectory).suffix:
+            recorded_path(config.trajectory)
+        localizer_settings(config, registry.factory(config.localizer))
+    except DuckiesimError as error:
+        raise type(error)(f"{scenario.path}: variant {run.variant!r}, seed {run.seed}: {error}") from None
 
 
 def known_scenarios() -> dict[str, Path]:
@@ -245,14 +284,16 @@ def load_scenario(name_or_path: str) -> Scenario:
                           f"_ . + = , -; not starting with a dot)")
     if not isinstance(data.get("description", ""), str):
         raise ConfigError(f"{path}: 'description' must be one line of text")
-    if "run" in data and "replay" in data:
-        raise ConfigError(f"{path}: a scenario has 'run' (simulated runs) or 'replay' (replays of a log), not both")
-    kind = "replay" if "replay" in data else "run"
-    base = data.get(kind) or {}
-    if not isinstance(base, dict):
-        raise ConfigError(f"{path}: '{kind}' must be a mapping of {kind} settings")
-    if "seed" in base:
-        raise ConfigError(f"{path}: {kind}: seed is set by 'seeds', not in '{kind}'")
+    kind = "mixed" if "run" in data and "replay" in data else "replay" if "replay" in data else "run"
+    bases = {}
+    for section in ("run", "replay"):
+        if section not in data and kind != section:
+            continue
+        bases[section] = data.get(section) or {}
+        if not isinstance(bases[section], dict):
+            raise ConfigError(f"{path}: '{section}' must be a mapping of {section} settings")
+        if "seed" in bases[section]:
+            raise ConfigError(f"{path}: {section}: seed is set by 'seeds', not in '{section}'")
     seeds = data.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
                                                            for s in seeds):
@@ -262,7 +303,14 @@ def load_scenario(name_or_path: str) -> Scenario:
         raise ConfigError(f"{path}: seeds: {configuration.show(repeated[0])} is given more than once (each seed's "
                           f"run has one folder)")
     has_variants = bool(data.get("variants"))
+    if kind == "mixed" and not has_variants:
+        raise ConfigError(f"{path}: a scenario with both 'run' and 'replay' lists variants, each setting one of them")
     variants = data.get("variants") or [{"name": "default", kind: {}}]
+    if kind == "mixed" and isinstance(variants, list):
+        for section in ("run", "replay"):
+            if not any(isinstance(variant, dict) and section in variant for variant in variants):
+                raise ConfigError(f"{path}: '{section}' is given but no variant sets '{section}' (each variant "
+                                  f"sets one of them)")
     if not isinstance(variants, list):
         raise ConfigError(f"{path}: 'variants' must be a list")
     swept = parse_sweep(data["sweep"], str(path)) if "sweep" in data else None
@@ -272,7 +320,7 @@ def load_scenario(name_or_path: str) -> Scenario:
                           f"{f' x {len(cells)} sweep cells' if swept else ''} is more than the "
                           f"{limits.MAX_SCENARIO_RUNS:,} runs a scenario may have")
     runs = []
-    replays = _ReplayBuilder(path) if kind == "replay" else None
+    replays = _ReplayBuilder(path)  # (also the maps from logs that simulated runs' worlds are)
     for index, variant in enumerate(variants):
         where = f"{path}: variants[{index}]"
         if not isinstance(variant, dict) or "name" not in variant:
@@ -281,15 +329,26 @@ def load_scenario(name_or_path: str) -> Scenario:
             if key not in VARIANT_KEYS:
                 raise ConfigError(f"{where}: unknown key {configuration.show(key)} (known: name, run, replay)")
         check_variant_name(variant["name"], where)
-        other = "run" if kind == "replay" else "replay"
-        if other in variant:
-            raise ConfigError(f"{where} ({variant['name']}): a {kind} scenario's variant sets '{kind}', not '{other}'")
-        override = variant.get(kind) or {}
+        if kind == "mixed":
+            if ("run" in variant) == ("replay" in variant):
+                raise ConfigError(f"{where} ({variant['name']}): in a scenario with both 'run' and 'replay', a "
+                                  f"variant sets one of them")
+            section = "run" if "run" in variant else "replay"
+        else:
+            section = kind
+            other = "run" if kind == "replay" else "replay"
+            if other in variant:
+                raise ConfigError(f"{where} ({variant['name']}): a {kind} scenario's variant sets '{kind}', not "
+                                  f"'{other}'")
+        override = variant.get(section) or {}
         if not isinstance(override, dict):
-            raise ConfigError(f"{where} ({variant['name']}): '{kind}' must be a mapping of {kind} settings")
+            raise ConfigError(f"{where} ({variant['name']}): '{section}' must be a mapping of {section} settings")
         if "seed" in override:
-            raise ConfigError(f"{where} ({variant['name']}): {kind}: seed is set by 'seeds', not in a variant")
-        merged = configuration.merged({k: v for k, v in base.items() if k != "map" or "map" not in override}, override)
+            raise ConfigError(f"{where} ({variant['name']}): {section}: seed is set by 'seeds', not in a variant")
+        base = bases[section]
+        replaced = ("map", "world")  # a map from a log is replaced whole, not merged key by key
+        merged = configuration.merged({k: v for k, v in base.items() if k not in replaced or k not in override},
+                                      override)
         for cell in cells:
             name = str(variant["name"])
             settings, what = merged, f"{where} ({name})"
@@ -298,23 +357,25 @@ def load_scenario(name_or_path: str) -> Scenario:
                 check_variant_name(name, f"{where} ({variant['name']}), sweep cell {cell.name}")
                 settings, what = configuration.merged(merged, cell.override()), f"{where} ({variant['name']}), sweep cell {cell.name}"
             for seed in seeds:
-                if replays is not None:
+                if section == "replay":
                     run = replays.run(name, seed, settings, what)
                 else:
-                    run = Run(name, seed, configuration.from_dict(RunConfig, {**settings, "seed": seed}, what))
+                    run = replays.simulated(name, seed, settings, what)
                 if cell is not None:
                     run = dataclasses.replace(run, base_variant=str(variant["name"]), cell=cell)
                 runs.append(run)
-    default_columns = REPLAY_SUMMARY_COLUMNS if kind == "replay" else SUMMARY_COLUMNS
+    default_columns = {"replay": REPLAY_SUMMARY_COLUMNS, "run": SUMMARY_COLUMNS,
+                       "mixed": REPLAY_SUMMARY_COLUMNS + PATH_COLUMNS}[kind]
     columns = data.get("columns", list(default_columns))
-    known_columns = (REPLAY_COLUMNS if kind == "replay" else
-                     SUMMARY_COLUMNS + KIDNAP_COLUMNS + CPU_COLUMNS + HEALTH_COLUMNS)
+    known_columns = {"replay": REPLAY_COLUMNS, "run": RUN_COLUMNS,
+                     "mixed": tuple(dict.fromkeys(REPLAY_COLUMNS + RUN_COLUMNS))}[kind]
     if not isinstance(columns, list):
         raise ConfigError(f"{path}: 'columns' must be a list of metric names")
     for column in columns:
         if column not in known_columns:
             raise ConfigError(f"{path}: columns: unknown {configuration.show(column)} (known"
                               f"{' for a replay' if kind == 'replay' else ''}: {', '.join(known_columns)})")
+    compare = _compare_spec(data["compare"], columns, names_of(variants), path) if "compare" in data else None
     names = [v["name"] for v in variants]
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: variant names must be unique")
@@ -324,7 +385,7 @@ def load_scenario(name_or_path: str) -> Scenario:
             if folder[:cut] in folders:
                 raise ConfigError(f"{path}: variant folder {'/'.join(folder[:cut])} would hold another run's "
                                   f"folder {'/'.join(folder)}: rename a variant")
-    if replays is not None and replays.maps:
+    if replays.maps:
         for name in names:
             if str(name).split("/")[0] == MAPS_FOLDER:
                 raise ConfigError(f"{path}: variant {name!r}: the folder {MAPS_FOLDER}/ holds the maps built from "
@@ -338,7 +399,43 @@ def load_scenario(name_or_path: str) -> Scenario:
                 raise ConfigError(f"{path}: sweep: plot: {configuration.show(metric)} is not one of the scenario's "
                                   f"columns ({', '.join(columns)})")
     return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs), tuple(columns), isolate, kind,
-                    tuple(replays.maps.values()) if replays else (), tuple(replays.files) if replays else (), swept)
+                    tuple(replays.maps.values()), tuple(replays.files), swept, compare)
+
+
+def names_of(variants: list) -> list[str]:
+    return [str(variant["name"]) for variant in variants]
+
+
+def _compare_spec(spec, columns: list, names: list[str], path: Path) -> dict:
+    """``compare`` checked: two variant prefixes, pairs of columns, a relative tolerance."""
+    where = f"{path}: compare"
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{where}: a mapping of {', '.join(COMPARE_KEYS)}")
+    for key in spec:
+        if key not in COMPARE_KEYS:
+            raise ConfigError(f"{where}: unknown key {configuration.show(key)} (known: {', '.join(COMPARE_KEYS)})")
+    real, simulated = spec.get("real"), spec.get("simulated")
+    for label, prefix in (("real", real), ("simulated", simulated)):
+        if not isinstance(prefix, str) or not SAFE_NAME.fullmatch(prefix):
+            raise ConfigError(f"{where}: {label} must be a variant name's first part, not {configuration.show(prefix)}")
+    if real == simulated:
+        raise ConfigError(f"{where}: real and simulated must be different prefixes")
+    metrics = spec.get("metrics")
+    if not isinstance(metrics, dict) or not metrics:
+        raise ConfigError(f"{where}: metrics must map a real run's column to a simulated run's")
+    for real_column, simulated_column in metrics.items():
+        for column in (real_column, simulated_column):
+            if column not in columns:
+                raise ConfigError(f"{where}: metrics: {configuration.show(column)} is not one of the scenario's "
+                                  f"columns")
+    tolerance = spec.get("tolerance", 0.3)
+    configuration.check_number(f"{where}: tolerance", tolerance, 0.0, 100.0)
+    pairs = [name.split("/", 1)[1] for name in names if name.startswith(f"{simulated}/")
+             and f"{real}/{name.split('/', 1)[1]}" in names]
+    if not pairs:
+        raise ConfigError(f"{where}: no variant {simulated}/NAME has a {real}/NAME to be set beside")
+    return {"real": real, "simulated": simulated, "metrics": dict(metrics), "tolerance": float(tolerance),
+            "pairs": pairs}
 
 
 def resolve_data_path(value: str) -> Path:
@@ -359,8 +456,12 @@ def _data_file_missing(where: str, written: str, resolved: str) -> ConfigError:
     return ConfigError(f"{where}: {written} not found (looked for {resolved})")
 
 
+RUN_FILE_KEYS = ("world", "map", "robot", "trajectory")  # a simulated run's settings that may name files
+
+
 class _ReplayBuilder:
-    """Builds a replay scenario's runs: its files resolved, its maps from logs named once each."""
+    """Builds a scenario's replays and its simulated runs: their files resolved, the maps from logs
+    they use named once each."""
 
     def __init__(self, path: Path):
         from duckiesim import replay
@@ -397,7 +498,7 @@ class _ReplayBuilder:
         chosen = merged.get("map")
         log_map = None
         if isinstance(chosen, dict):
-            log_map = self._log_map(chosen, replay_options, f"{where}: replay: map")
+            log_map = self._log_map(chosen, replay_options.log_options, f"{where}: replay: map", "replay: map")
             settings["map"] = None
         elif chosen is None:
             raise ConfigError(f"{where}: replay: 'map' is a map yaml or {{from_log: SOURCE, poses: REF | null, "
@@ -409,7 +510,24 @@ class _ReplayBuilder:
             raise ConfigError(f"{where}: replay: localizer none has nothing to replay; name a localizer")
         return Run(variant, seed, config, replay_options, log_map)
 
-    def _log_map(self, spec: dict, replay_options, where: str) -> str:
+    def simulated(self, variant: str, seed: int, merged: dict, where: str) -> Run:
+        """A simulated run: its files in the checkout (a value with a ``/``), its world perhaps a map
+        built from a log (replaced by that map's yaml when it is built: ``_run_task``)."""
+        settings, log_world = dict(merged), None
+        for key in RUN_FILE_KEYS:
+            value = settings.get(key)
+            if isinstance(value, str) and "/" in value:
+                settings[key] = self._file(value, f"run: {key}")
+        if isinstance(settings.get("packages"), dict):
+            settings["packages"] = {name: self._file(folder, f"run: packages: {name}") if isinstance(folder, str)
+                                    else folder for name, folder in settings["packages"].items()}
+        if isinstance(settings.get("world"), dict):
+            log_world = self._log_map(settings["world"], {}, f"{where}: run: world", "run: world")
+            settings["world"] = "default"  # a stand-in until the map is built
+        config = configuration.from_dict(RunConfig, {**settings, "seed": seed}, where)
+        return Run(variant, seed, config, log_world=log_world)
+
+    def _log_map(self, spec: dict, log_options: dict, where: str, label: str) -> str:
         from duckiesim.logmap import LogMapOptions, log_mapping_defaults
 
         for key in spec:
@@ -417,11 +535,11 @@ class _ReplayBuilder:
                 raise ConfigError(f"{where}: unknown key {configuration.show(key)} (known: {', '.join(LOG_MAP_KEYS)})")
         if "from_log" not in spec:
             raise ConfigError(f"{where}: 'from_log' names the log the map is built from")
-        values = {"source": self._file(spec["from_log"], "replay: map: from_log"),
-                  "poses": None if spec.get("poses") is None else self._file(spec["poses"], "replay: map: poses"),
+        values = {"source": self._file(spec["from_log"], f"{label}: from_log"),
+                  "poses": None if spec.get("poses") is None else self._file(spec["poses"], f"{label}: poses"),
                   "relations": None if spec.get("relations") is None else self._file(spec["relations"],
-                                                                                     "replay: map: relations"),
-                  "scans": spec.get("scans", "all"), "log_options": replay_options.log_options,
+                                                                                     f"{label}: relations"),
+                  "scans": spec.get("scans", "all"), "log_options": log_options,
                   **{key: spec[key] for key in ("first_scans", "every") if key in spec}}
         if values["scans"] not in ("all", "even", "odd"):
             raise ConfigError(f"{where}: scans must be all, even or odd, not {configuration.show(values['scans'])}")
@@ -468,6 +586,10 @@ def _format(value) -> str:
     return str(value)
 
 
+def _cell(value) -> str:
+    return "-" if value is None else _format(value)
+
+
 def summarize(scenario: Scenario, rows: list[dict]) -> dict:
     columns = [c for c in scenario.columns if any(c in row for row in rows)]
     per_variant = []
@@ -489,10 +611,32 @@ def summarize(scenario: Scenario, rows: list[dict]) -> dict:
         per_variant.append(entry)
     summary = {"scenario": scenario.name, "description": scenario.description, "columns": columns,
                "runs": rows, "variants": per_variant}
+    if scenario.compare is not None:
+        summary["comparison"] = compare_variants(scenario.compare, per_variant)
     if scenario.sweep is not None:
         summary["sweep"] = {"mode": scenario.sweep.mode, "keys": list(scenario.sweep.keys),
                             "plot": list(scenario.sweep.plot) or columns[:2], "cells": len(scenario.sweep.cells)}
     return summary
+
+
+def compare_variants(spec: dict, per_variant: list[dict]) -> list[dict]:
+    """Each simulated variant's column means beside its real one's: the relative difference
+    (simulated - real) / real and whether it lies within the tolerance (None where either is missing)."""
+    means = {entry["variant"]: entry for entry in per_variant}
+    rows = []
+    for name in spec["pairs"]:
+        real, simulated = means.get(f"{spec['real']}/{name}"), means.get(f"{spec['simulated']}/{name}")
+        for real_column, simulated_column in spec["metrics"].items():
+            real_value = real.get(f"{real_column}_mean") if real else None
+            simulated_value = simulated.get(f"{simulated_column}_mean") if simulated else None
+            difference = None
+            if real_value is not None and simulated_value is not None and real_value != 0:
+                difference = (simulated_value - real_value) / abs(real_value)
+            rows.append({"name": name, "real_column": real_column, "simulated_column": simulated_column,
+                         "real": real_value, "simulated": simulated_value, "relative_difference": difference,
+                         "within_tolerance": None if difference is None else bool(abs(difference) <= spec["tolerance"]),
+                         "tolerance": spec["tolerance"]})
+    return rows
 
 
 def summary_markdown(summary: dict) -> str:
@@ -522,6 +666,16 @@ def summary_markdown(summary: dict) -> str:
                                                     f" +- {_format(entry[f'{c}_ci95'])}") for c in columns]
             lines.append(f"| {entry.get('base_variant', entry['variant'])} | " + " | ".join(values) +
                          f" | {entry['runs']} | " + " | ".join(cells) + " |")
+    if summary.get("comparison"):
+        lines += ["", "Simulated against real (the variants' means; relative difference (simulated - real) / real):",
+                  "", "| variant | real | simulated | real value | simulated value | difference | within tolerance |",
+                  "|---|---|---|---|---|---|---|"]
+        for entry in summary["comparison"]:
+            difference = "-" if entry["relative_difference"] is None else f"{entry['relative_difference']:+.0%}"
+            verdict = "-" if entry["within_tolerance"] is None else \
+                f"{'yes' if entry['within_tolerance'] else 'no'} (+-{entry['tolerance']:.0%})"
+            lines.append(f"| {entry['name']} | {entry['real_column']} | {entry['simulated_column']} | "
+                         f"{_cell(entry['real'])} | {_cell(entry['simulated'])} | {difference} | {verdict} |")
     if summary.get("maps"):
         lines += ["", "Maps built from logs (OUT/<scenario>/maps/; relations: the map's own poses):", "",
                   "| map | from | poses | scans | scans used | surface spread m | relations | relations m "
@@ -573,6 +727,8 @@ def _run_task(scenario: Scenario, item: Run, folder: Path, maps: dict, map_diges
     config = item.config
     if item.log_map is not None:
         config = dataclasses.replace(config, map=maps[item.log_map]["map"])
+    if item.log_world is not None:
+        config = dataclasses.replace(config, world=maps[item.log_world]["map"])
     kind = "replay" if item.replay is not None else "run"
     replay = configuration.to_dict(item.replay) if item.replay is not None else None
     if item.replay is not None:  # the log's seconds, roughly: its scans at a typical 10 Hz (the whole Intel log: 1,363 s)
@@ -580,7 +736,8 @@ def _run_task(scenario: Scenario, item: Run, folder: Path, maps: dict, map_diges
     else:
         cost = config.duration
     return Task(kind, folder / item.variant / f"seed{item.seed}", config, item.replay, isolate=scenario.isolate,
-                digest=digest(kind, configuration.to_dict(config), replay, map_digests.get(item.log_map)), cost=cost)
+                digest=digest(kind, configuration.to_dict(config), replay, map_digests.get(item.log_map),
+                              map_digests.get(item.log_world)), cost=cost)
 
 
 def run_scenario(scenario: Scenario, out: Path, progress: bool = True, workers: int | None = 1,
@@ -676,6 +833,8 @@ def run_scenarios(scenarios: list[Scenario], out: Path, progress: bool = True, w
                             "sweep": dict(item.cell.values)})
             if item.replay is not None:
                 row["map"] = item.log_map or item.config.map
+            if item.log_world is not None:
+                row["world"] = item.log_world
             rows.append({**row, **{k: metrics.get(k) for k in scenario.columns if k in metrics}})
         summary = summarize(scenario, rows)
         if scenario.log_maps:

@@ -34,7 +34,7 @@ from duckiesim.config import RunConfig, to_dict
 from duckiesim.errors import ConfigError, DuckiesimError, caused_by_interrupt
 from duckiesim.localization import registry
 from duckiesim.localization.base import HEALTH_STATES, Drawables, LocalizationMap, LocalizerContext
-from duckiesim.metrics import RECOVERED_M, cpu_metrics, health_metrics, trajectory_metrics
+from duckiesim.metrics import BEYOND_M, RECOVERED_M, WITHIN_M, cpu_metrics, health_metrics, trajectory_metrics
 from duckiesim.runner import RESULT_FILES as RUN_RESULT_FILES
 from duckiesim.runner import LocalizerFaults, RunLog, localizer_settings, loop_and_write, one_line
 from duckiesim.viz import NullViz, Viz
@@ -47,8 +47,6 @@ from duckiesim.viz import NullViz, Viz
 # 0.5 degree is about what one of its poses is off from its own map.
 REFERENCE_STDDEV_M = 0.02
 REFERENCE_STDDEV_DEG = 0.5
-WITHIN_M = 0.10  # within_10cm_share
-BEYOND_M = 0.30  # beyond_30cm
 # A scored pose beyond WITHIN_M of the reference is put to the relations (ground truth of relative
 # motion, independent of the reference): those with an end within RELATION_WINDOW_S of it, if
 # at least RELATION_MIN_COUNT, agreeing with the estimate to RELATION_AGREE_M (median) say the

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from duckiesim.localization.base import (HEALTH_STATES, Drawables, Estimate, Loc
                                          LocalizerContext, Measurement, SensorDescription)
 from duckiesim.map_source import resolve_localization_map
 from duckiesim.metrics import (collision_metrics, cpu_metrics, health_metrics, kidnap_metrics, relative_drift,
-                               trajectory_metrics)
+                               recorded_path_metrics, trajectory_metrics)
 from duckiesim.robot import RobotDescription, load_robot
 from duckiesim.sim import Simulation
 from duckiesim.trajectories import Driver, RecordedPathDriver, RouteDriver, bump_driver, make_driver
@@ -469,7 +470,26 @@ def summarize(setup: Setup, log: RunLog, wall_seconds: float) -> dict:
         metrics.update(health_metrics(stamps, true, estimates, np.array(log.health)))
         if config.kidnap is not None:
             metrics.update(kidnap_metrics(stamps, true, estimates, np.array(log.health), config.kidnap.at))
+        elif isinstance(setup.driver, RecordedPathDriver):  # (a kidnap moves the run to another instant of it)
+            metrics.update(_recorded_path_metrics(setup, stamps, true, estimates))
     return metrics
+
+
+RECORDED_PATH_STREAM = 7  # the reference errors' draws: a generator of their own, from the run's seed
+
+
+def _recorded_path_metrics(setup: Setup, stamps, true, estimates) -> dict:
+    """A run along a recorded path scored at the recording's instants, as a replay of it would be."""
+    from duckiesim.replay import REFERENCE_STDDEV_M
+
+    driver = setup.driver
+    instants = driver.stamps - driver.offset
+    instants = instants[instants >= 0.0]
+    rng = np.random.default_rng([setup.config.seed, RECORDED_PATH_STREAM])
+    # a reference's 2 cm is its error's rms in the plane: GMapping's sub-cell error on its 5 cm grid,
+    # 5 / sqrt(12) = 1.4 cm per axis (replay adds the 2 cm to each axis' variance, a bound for the NEES)
+    return recorded_path_metrics(stamps, true, estimates, instants, setup.robot.laser.period / 2,
+                                 REFERENCE_STDDEV_M / math.sqrt(2.0), rng)
 
 
 def write_outputs(setup: Setup, log: RunLog, metrics: dict, out: Path, report: bool = True,

@@ -315,6 +315,11 @@ class RecordedPathDriver:
     def duration(self) -> float:
         return float(self.stamps[-1])
 
+    @property
+    def offset(self) -> float:
+        """s into the recording at simulated time 0."""
+        return self._offset
+
     def reference_at(self, t: float) -> tuple[np.ndarray, float, float]:
         """(pose, v, w) of the recording at ``t`` s after its start (pose interpolated, velocities of
         the segment t falls in)."""

@@ -2,7 +2,9 @@
 
 import json
 
+import numpy as np
 import pytest
+import yaml
 
 from duckiesim import experiments
 from duckiesim.cli import main
@@ -159,7 +161,9 @@ def test_a_replay_scenario_builds_each_map_once_and_replays_every_variant(tmp_pa
 @pytest.mark.parametrize("change, expected", [
     (("  first_scans: 600\n", "  first_scans: 600\n  duration: 5.0\n"), "replay: unknown key 'duration'"),
     (("scans: even}", "scans: even, cells: 2}"), "replay: map: unknown key 'cells'"),
-    (("description:", "run: {duration: 1.0}\ndescription:"), "'run' (simulated runs) or 'replay'"),
+    (("{name: held-out/ekf-icp-original, replay:", "{name: held-out/ekf-icp-original, run: {duration: 1.0}, replay:"),
+     "a replay scenario's variant sets 'replay', not 'run'"),
+    (("description:", "run: {duration: 1.0}\ndescription:"), "'run' is given but no variant sets 'run'"),
     (("{localizer: ekf-icp, score_on: odd}", "{localizer: ekf-icp, score_on: both}"), "score_on"),
     (("data/intel/relations", "data/intel/no-such-file"), "replay: relations: data/intel/no-such-file not found"),
 ])
@@ -191,3 +195,88 @@ def test_a_file_where_the_maps_folder_goes_is_an_error_before_anything_runs(tmp_
     (tmp_path / "out" / "short-intel" / "maps").write_text("not a folder")
     assert main(["experiment", str(path), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     assert "maps" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+SIM_VS_REAL = """description: the Intel lab's first minute, real (a replay) and simulated (a run in the log's map as the world)
+replay:
+  source: data/intel/intel.log.xz
+  reference: data/intel/intel.gfs.log.xz
+  first_scans: 300
+  map: &lab {from_log: data/intel/intel.log.xz, poses: data/intel/intel.gfs.log.xz, first_scans: 2000}
+run:
+  world: *lab
+  trajectory: data/intel/intel.gfs.log.xz
+  duration: 20.0
+  robot: tests/robots/burger_like_description/urdf/burger_like.urdf.xacro
+  packages: {burger_like_description: tests/robots/burger_like_description}
+  sensor_profile: sick-lms
+  laser_rate_hz: 5.0
+  on_collision: continue
+columns: [scored_poses, ate_median_m, within_10cm_share, path_scored_poses, path_ate_median_m,
+          path_ate_median_with_reference_error_m, path_within_10cm_with_reference_error_share]
+compare:
+  real: real
+  simulated: sim
+  metrics: {ate_median_m: path_ate_median_with_reference_error_m,
+            within_10cm_share: path_within_10cm_with_reference_error_share}
+variants:
+  - {name: real/ekf-icp, replay: {localizer: ekf-icp}}
+  - {name: sim/ekf-icp, run: {localizer: ekf-icp}}
+"""
+
+
+def test_a_simulated_run_in_a_logs_map_is_set_beside_the_real_replay(tmp_path, intel_data):
+    """One scenario with both a replay and a run: the map built from the log once, the run's world
+    that map, the run scored at GMapping's instants within its 20 s, the comparison the two rows'."""
+    from duckiesim.reference import load_reference
+    from duckiesim.tum import read_tum
+
+    path = tmp_path / "sim-vs-real-short.yaml"
+    path.write_text(SIM_VS_REAL)
+    scenario = experiments.load_scenario(str(path))
+    assert scenario.kind == "mixed" and len(scenario.log_maps) == 1
+    real, simulated = scenario.runs
+    assert real.log_map == simulated.log_world == scenario.log_maps[0].name
+    assert simulated.config.trajectory == str(intel_data / "intel.gfs.log.xz")  # data/... in the checkout
+    out = tmp_path / "out"
+    assert main(["experiment", str(path), "--out", str(out), "--no-progress", "--workers", "1"]) == 0
+    folder = out / "sim-vs-real-short"
+    summary = json.loads((folder / "summary.json").read_text())
+    rows = {row["variant"]: row for row in summary["runs"]}
+    run_metrics = json.loads((folder / "sim" / "ekf-icp" / "seed0" / "metrics.json").read_text())
+    run_config = yaml.safe_load((folder / "sim" / "ekf-icp" / "seed0" / "config.yaml").read_text())
+    assert run_config["world"] == str(folder / "maps" / f"{scenario.log_maps[0].name}.yaml")
+    assert rows["sim/ekf-icp"]["world"] == scenario.log_maps[0].name
+    reference = load_reference(intel_data / "intel.gfs.log.xz")
+    instants = reference.stamps - reference.stamps[0]  # the run's scans are 0.2 s apart: each instant within
+    stamps, _ = read_tum(folder / "sim" / "ekf-icp" / "seed0" / "estimate.tum")  # the run's span has one 0.1 s near
+    within = np.sum((instants >= stamps[0] - 0.1) & (instants <= stamps[-1] + 0.1))
+    assert rows["sim/ekf-icp"]["path_scored_poses"] == within > 3
+    assert rows["sim/ekf-icp"]["path_ate_median_m"] < 0.05 and rows["real/ekf-icp"]["ate_median_m"] < 0.05
+    comparison = {entry["real_column"]: entry for entry in summary["comparison"]}
+    median = comparison["ate_median_m"]
+    assert median["real"] == rows["real/ekf-icp"]["ate_median_m"]
+    assert median["simulated"] == rows["sim/ekf-icp"]["path_ate_median_with_reference_error_m"]
+    assert median["relative_difference"] == pytest.approx((median["simulated"] - median["real"]) / median["real"])
+    assert median["within_tolerance"] == (abs(median["relative_difference"]) <= 0.3)
+    assert "Simulated against real" in (folder / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("change, expected", [
+    (("  - {name: sim/ekf-icp, run: {localizer: ekf-icp}}", "  - {name: sim/ekf-icp}"), "variant sets one of them"),
+    (("  - {name: sim/ekf-icp, run: {localizer: ekf-icp}}", "  - {name: sim/ekf-icp, run: {world: {from_log: "
+      "data/intel/intel.log.xz, cells: 3}}}"), "run: world: unknown key 'cells'"),
+    (("simulated: sim", "simulated: simulation"), "no variant simulation/NAME has a real/NAME"),
+    (("within_10cm_share: path", "health_lost_s: path"), "'health_lost_s' is not one of the scenario's columns"),
+    (("  real: real\n", "  real: real\n  colour: red\n"), "compare: unknown key 'colour'"),
+    (("trajectory: data/intel/intel.gfs.log.xz", "trajectory: data/intel/no-such.log.xz"),
+     "run: trajectory: data/intel/no-such.log.xz not found"),
+])
+def test_a_malformed_sim_vs_real_scenario_is_one_line_naming_the_file(tmp_path, capsys, intel_data, change, expected):
+    path = tmp_path / "broken.yaml"
+    assert change[0] in SIM_VS_REAL
+    path.write_text(SIM_VS_REAL.replace(*change))
+    assert main(["experiment", str(path), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(path) in lines[0] and expected in lines[0], lines
+    assert not (tmp_path / "out").exists()

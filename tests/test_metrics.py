@@ -177,3 +177,39 @@ def test_tum_empty_missing_and_unwritable(tmp_path):
     with pytest.raises(TrajectoryFileError, match="cannot write"):
         (tmp_path / "a_file").write_text("x")
         write_tum(tmp_path / "a_file" / "below_a_file.tum", [0.0], [[0.0, 0.0, 0.0]])
+
+
+def test_recorded_path_metrics_score_the_steps_nearest_the_recordings_instants():
+    """Each of the recording's instants takes the run's step nearest it (within the tolerance): the
+    steps' errors are 1 cm x their index, so a wrong pick shows; instants beyond the run's steps or
+    between them by more than the tolerance are not scored."""
+    stamps = np.arange(0, 100) * 0.2
+    true = np.zeros((100, 3))
+    est = true.copy()
+    est[:, 0] = 0.01 * np.arange(100)  # step k is k cm off
+    instants = np.array([0.25, 0.35, 4.0, 7.05, 7.15, 19.8, 19.85, 25.0, 5.5])  # 5.5: 0.1 from 5.4 and 5.6
+    figures = metrics.recorded_path_metrics(stamps, true, est, instants, 0.06, 0.0, np.random.default_rng(0))
+    picked = np.array([1, 2, 20, 35, 36, 99, 99])  # 19.85 is within 0.06 of 19.8; 25.0 and 5.5 are not scored
+    assert figures["path_scored_poses"] == len(picked)
+    assert figures["path_ate_median_m"] == pytest.approx(np.median(0.01 * picked))
+    assert figures["path_within_10cm_share"] == pytest.approx(np.mean(0.01 * picked <= 0.10))
+    assert figures["path_beyond_30cm"] == int(np.sum(0.01 * picked > 0.30))
+    # no reference error: the same figures
+    assert figures["path_ate_median_with_reference_error_m"] == pytest.approx(figures["path_ate_median_m"])
+    assert figures["path_within_10cm_with_reference_error_share"] == pytest.approx(figures["path_within_10cm_share"])
+    empty = metrics.recorded_path_metrics(stamps, true, est, np.array([100.0]), 0.06, 0.02, np.random.default_rng(0))
+    assert empty["path_scored_poses"] == 0 and empty["path_ate_median_m"] is None
+
+
+def test_a_reference_error_alone_gives_the_rayleigh_median():
+    """An exact estimate scored against the truth plus Gaussian error of sigma per axis: the error's
+    median is sigma sqrt(2 ln 2) (Rayleigh), its share within 10 cm 1 - exp(-0.01 / (2 sigma^2))."""
+    stamps = np.arange(5000) * 0.1
+    poses = np.zeros((5000, 3))
+    sigma = 0.05
+    figures = metrics.recorded_path_metrics(stamps, poses, poses, stamps, 0.01, sigma, np.random.default_rng(1))
+    assert figures["path_ate_median_m"] == 0.0 and figures["path_within_10cm_share"] == 1.0
+    assert figures["path_ate_median_with_reference_error_m"] == pytest.approx(sigma * math.sqrt(2 * math.log(2)),
+                                                                              rel=0.01)
+    assert figures["path_within_10cm_with_reference_error_share"] == pytest.approx(
+        1 - math.exp(-0.01 / (2 * sigma ** 2)), abs=0.005)

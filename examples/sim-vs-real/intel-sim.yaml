@@ -24,8 +24,9 @@ laser_effects:
   short_return_probability: 0.05
   mixed_pixel_probability: 0.46
   range_noise_per_m: 0.005
-# wheel odometry sized so that its rotation error per radian over 30 s windows (19.7%) is the real
-# log's (19.0%; `duckiesim calibrate ... --compare-run RUN`)
+# wheel odometry sized so that its errors over 30 s windows are the real log's (21.4% of the distance
+# driven and 22.4% of the rotation against the log's 21.7% and 22.7%; over 3 s, 8.1% and 14.3% against
+# 9.8% and 11.3%: `duckiesim calibrate ... --compare-run RUN`)
 simulation:
-  encoders: {noise_stddev_per_rad: 0.005, slip: 0.001, radius_scale_error: 0.03, track_error: -0.01,
-             turn_slip_per_rad_s: 0.005}
+  encoders: {noise_stddev_per_rad: 0.03, slip: 0.004, radius_scale_error: 0.07, track_error: -0.02,
+             turn_slip_per_rad_s: 0.01}
