@@ -3,8 +3,8 @@
 ``laser_effects.returns`` says what happens to a return, in numpy, over any number of scans at once
 (the calibration runs it on a whole log); here the same, beam by beam, for the one scan the simulator
 takes 40 times a simulated second: with every effect on, the numpy version cost 4.6x a raw
-``mj_multiRay`` (about 60 small array operations of 1.5 us each), this about 1.6x (of which the
-normals MuJoCo returns for the incidence are 1.13x). The two agree
+``mj_multiRay`` (about 60 small array operations of 1.5 us each), this about 1.45x with the cast
+(of which the normals MuJoCo returns for the incidence are 1.13x). The two agree
 (tests/test_laser_effects.py); without numba installed, ``lidar`` uses the numpy version.
 """
 
