@@ -1,4 +1,4 @@
-description: "Scenarios that tell localizers apart (issue 12): every localizer on the same seeds in the default world, figure8 60 s (fast: the 'fast' route at 1 m/s), each scenario one effect or set of them. nominal: the ideal laser and odometry (the baseline). realistic: the 'realistic' sensor profile (sweep, 5 ms latency, noise growing with range and incidence, returns fading past 80 deg and beyond 12 m at 10% reflectivity, mixed pixels, short returns, 0.05 deg jitter) with a real robot's odometry (duckiesim.drive.REAL_ROBOT_ENCODERS). crowd-5 / crowd-20: that many people walking, in no map. glass: two glass panes in no map (the beam passes, returning near normal incidence). fast: 1 m/s, turns up to 2 rad/s, the laser swept (ekf-icp and the original's method deskew by the odometry; fast-no-deskew/ekf-icp does not). low-cost-lidar: a 360-beam, 5 Hz, 3.5 m unit (the 'low-cost-360' profile)."
+description: "Scenarios that tell localizers apart (issue 12): every localizer on the same seeds in the default world, figure8 60 s (fast: the 'fast' route at 1 m/s), each scenario one effect or set of them. nominal: the ideal laser and odometry (the baseline). realistic: the 'realistic' sensor profile (sweep, 5 ms latency, noise growing with range and incidence, returns fading past 80 deg and beyond 12 m at 10% reflectivity, mixed pixels, short returns, 0.05 deg jitter) with a real robot's odometry (duckiesim.drive.REAL_ROBOT_ENCODERS). crowd-5 / crowd-20: that many people walking, in no map. glass: two glass panes in no map (the beam passes, returning near normal incidence). fast: 1 m/s, turns up to 2 rad/s, the laser swept (ekf-icp and the original's method deskew by the odometry; fast-no-deskew/ekf-icp does not). low-cost-lidar: a 360-beam, 5 Hz, 3.5 m unit (the 'low-cost-360' profile). doors: the office world's explore route (98 s) with its middle doorway's sliding door shutting and opening every 9 s, in no map."
 run:
   world: default
   trajectory: figure8
@@ -43,3 +43,13 @@ variants:
   - {name: low-cost-lidar/ekf-icp, run: {localizer: ekf-icp, sensor_profile: low-cost-360}}
   - {name: low-cost-lidar/ekf-icp-original, run: {localizer: ekf-icp-original, sensor_profile: low-cost-360}}
   - {name: low-cost-lidar/amcl, run: {localizer: amcl, sensor_profile: low-cost-360}}
+  - name: doors/ekf-icp
+    run:
+      localizer: ekf-icp
+      world: office
+      trajectory: explore
+      duration: 98.0
+      world_changes: &middle_door
+        doors: [{name: middle, x: 0.0, y: 0.0, width_m: 1.0, closed_s: 4.0, open_s: 4.0, travel_s: 1.0}]
+  - {name: doors/ekf-icp-original, run: {localizer: ekf-icp-original, world: office, trajectory: explore, duration: 98.0, world_changes: *middle_door}}
+  - {name: doors/amcl, run: {localizer: amcl, world: office, trajectory: explore, duration: 98.0, world_changes: *middle_door}}

@@ -141,3 +141,29 @@ def test_a_door_does_not_shut_on_the_robot():
     for step in range(121, 151):  # the robot leaves at 3 s: it shuts within its travel time (0.5 s)
         doors.step(step * 0.025, 0.025, np.array([5.0, 5.0]))
     assert doors.opening[0] == 0.0
+
+
+def test_ekf_icp_tracks_through_the_office_while_its_middle_door_shuts_and_opens():
+    """The office's explore route with the middle doorway's door cycling (shut 4 s, open 4 s), in no
+    map: the scans see the door (they differ from the same seed's without it, where the doorway is),
+    and ekf-icp's estimate stays within 2 cm of the truth, never lost nor uncertain."""
+    from duckiesim.runner import summarize
+
+    def scans_and_metrics(doors: bool):
+        settings = {"world": "office", "trajectory": "explore", "duration": 98.0, "localizer": "ekf-icp",
+                    "save_scans": True}
+        if doors:
+            settings["world_changes"] = {"doors": [{"name": "middle", "x": 0.0, "y": 0.0, "width_m": 1.0,
+                                                    "closed_s": 4.0, "open_s": 4.0, "travel_s": 1.0}]}
+        setup = prepare(from_dict(RunConfig, settings, "test"))
+        log, interrupted, wall = execute(setup, progress=False)
+        assert not interrupted
+        return np.array(log.ranges), summarize(setup, log, wall)
+
+    with_door, metrics = scans_and_metrics(True)
+    without, _ = scans_and_metrics(False)
+    changed = np.any(with_door != without, axis=1)
+    assert 0.1 < changed.mean() < 0.9  # the scans with the doorway in sight, the door shut or moving
+    assert metrics["ate_max_m"] < 0.02 and metrics["ate_rmse_m"] < 0.01
+    assert metrics["health_lost_s"] == 0.0 and metrics["health_uncertain_s"] == 0.0
+    assert metrics["collisions"] == 0
