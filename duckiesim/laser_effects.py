@@ -18,8 +18,9 @@ instant per scan, Gaussian range noise) stays the default and every existing fig
 - no return as ``+inf`` (REP 117) or as ``range_max`` (as many drivers report it).
 
 ``PROFILES`` are named sensors: ``ideal`` (the robot's own description, no effects), ``realistic``
-(the robot's own fan with every effect at the sizes below) and three sensor classes users have, each
-with the datasheet figures it follows; a profile sets the beams, rate and range too.
+(the robot's own fan with every effect at the sizes below), three sensor classes users have, each
+with the datasheet figures it follows, and ``sick-lms-intel``, the SICK-like unit with the effects
+fitted to the real Intel lab log; a profile sets the beams, rate and range too.
 """
 
 from __future__ import annotations
@@ -165,6 +166,18 @@ PROFILES = {
     "sick-lms": SensorProfile(
         "sick-lms", "SICK LMS 291-like: 181 beams over 180 deg, 75 Hz, 80 m (30 m at 10%), 1 cm noise",
         dataclasses.replace(REALISTIC, detection_range_10pct_m=30.0, range_noise_per_m=0.0),
+        samples=181, angle_min=-math.pi / 2, angle_max=math.pi / 2, range_min=0.0, range_max=80.0,
+        range_resolution=0.01, noise_stddev=0.01, update_rate=75.0),
+    # The same unit as the Intel Research Lab's log shows it: `duckiesim calibrate` on the whole log
+    # (904 of GMapping's poses; README: Realism) fitted the incidence noise, the detection range,
+    # short returns and mixed pixels; its range noise per metre (0.01, at the search's bound: it stands
+    # in for the map's and the reference's errors, which grow the real residuals with range) halved.
+    # experiments/sim-vs-real.yaml drives the simulated lab with it.
+    "sick-lms-intel": SensorProfile(
+        "sick-lms-intel", "the SICK LMS 291-like unit as calibrated on the Intel lab's log (5% short returns, "
+        "46% mixed pixels, 8.8 m at 10%)",
+        dataclasses.replace(REALISTIC, detection_range_10pct_m=8.8, range_noise_per_m=0.005, incidence_noise=0.55,
+                            dropout_incidence_deg=90.0, short_return_probability=0.05, mixed_pixel_probability=0.46),
         samples=181, angle_min=-math.pi / 2, angle_max=math.pi / 2, range_min=0.0, range_max=80.0,
         range_resolution=0.01, noise_stddev=0.01, update_rate=75.0),
     # Hokuyo UTM-30LX: 1081 beams over 270 deg (0.25 deg), 40 Hz (25 ms a turn: the fan takes 3/4

@@ -10,13 +10,11 @@ run:
   # the lab's passages are narrower than mybot's swing turning in place
   robot: tests/robots/burger_like_description/urdf/burger_like.urdf.xacro
   packages: {burger_like_description: tests/robots/burger_like_description}
-  # the log's laser: a SICK LMS 291's fan, its scans kept at the log's 5 Hz
-  sensor_profile: sick-lms
+  # the log's laser, a SICK LMS 291's fan with the effects `duckiesim calibrate` fitted on the whole
+  # log (README: Realism), its scans kept at the log's 5 Hz
+  sensor_profile: sick-lms-intel
   laser_rate_hz: 5.0
   on_collision: continue
-  # `duckiesim calibrate` on the whole log (README: Realism): its fit of the static effects
-  laser_effects: {incidence_noise: 0.55, dropout_incidence_deg: 90.0, detection_range_10pct_m: 8.8,
-                  short_return_probability: 0.05, mixed_pixel_probability: 0.46, range_noise_per_m: 0.005}
   # wheel odometry sized so that its errors over 30 s windows are the real log's (21.4% of the distance
   # driven and 22.4% of the rotation against the log's 21.7% and 22.7%; over 3 s, 8.1% and 14.3% against
   # 9.8% and 11.3%: `duckiesim calibrate ... --compare-run RUN`)

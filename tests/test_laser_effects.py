@@ -205,7 +205,8 @@ def test_glass_passes_the_beam_except_near_normal_incidence(tmp_path, mybot):
 # -- profiles and configuration -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("name, beams, rate", [("sick-lms", 181, 75.0), ("hokuyo-utm30lx", 1081, 40.0),
-                                               ("low-cost-360", 360, 5.0), ("realistic", 720, 40.0)])
+                                               ("low-cost-360", 360, 5.0), ("realistic", 720, 40.0),
+                                               ("sick-lms-intel", 181, 75.0)])
 def test_a_profile_sets_the_fan_and_rate_and_localizes(name, beams, rate):
     setup = prepare(RunConfig(duration=6.0, sensor_profile=name, trajectory="figure8"))
     assert setup.sensor.beams == beams and setup.robot.laser.update_rate == rate
