@@ -175,13 +175,16 @@ class LocalizerConfig:
     reanchor_max_disagreement_deg: float = 2.0  # ... and this, after the odometry between them
     # ... and only for an error the odometry could have made since the last accepted correction:
     # position reanchor_max_error_m + per_m x distance + m_per_rad x rotation, yaw likewise
-    # (Intel's wheel odometry against GMapping: 5.5% of distance, up to 9 cm over a turn in place)
+    # (Intel's wheel odometry against GMapping: 5.5% of distance, up to 9 cm over a turn in place;
+    # at the end of one fast turn it reported a few degrees while registrations explaining 97% of
+    # the scan, consistent with each other, walked 3.5 to 10.7 deg off the prediction in 3 s: half
+    # its reported turn, not a fifth, so that the gate does not hold the estimate 11 deg off)
     reanchor_max_error_m: float = 0.05
     reanchor_error_per_m: float = 0.15
     reanchor_error_m_per_rad: float = 0.1
     reanchor_max_error_deg: float = 2.0
     reanchor_error_rad_per_m: float = 0.1
-    reanchor_error_rad_per_rad: float = 0.2
+    reanchor_error_rad_per_rad: float = 0.5
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     # scan-to-map registration; its noise model's sensor and map fields left None are filled from
     # the robot's laser and the map at run preparation
