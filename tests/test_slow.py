@@ -52,8 +52,8 @@ def test_map_mismatch_both_variants_within_3cm(tmp_path):
 def test_real_intel_ekf_icp_on_the_map_from_gmappings_poses_follows_gmapping(tmp_path):
     """The whole Intel log (13,631 scans) with ekf-icp in the map from all of GMapping's poses
     (experiment real-intel, variant reference-map/ekf-icp), against GMapping's 910 poses. Floors
-    with margin on today's figures (98.4% within 10 cm, median 2.1 cm, yaw RMSE 0.76 deg, NEES 2.1,
-    one relocalization, one pose beyond 30 cm, 0.3% of the log lost; relations 1.9 cm, 0.33 deg).
+    with margin on today's figures (98.7% within 10 cm, median 2.1 cm, yaw RMSE 0.81 deg, NEES 1.9,
+    one relocalization, none beyond 30 cm, 0.3% of the log lost; relations 1.9 cm, 0.36 deg).
     Issue 10's targets not met yet: >= 99.5% within 10 cm, and no pose beyond 30 cm."""
     import dataclasses
 
@@ -69,3 +69,20 @@ def test_real_intel_ekf_icp_on_the_map_from_gmappings_poses_follows_gmapping(tmp
     assert row["yaw_rmse_deg"] <= 1.0 and 1.0 <= row["nees_mean"] <= 6.0
     assert row["relocalizations"] <= 3 and row["health_lost_share"] <= 0.02
     assert row["relations_translational_mean_m"] <= 0.03 and row["relations_rotational_mean_deg"] <= 0.6
+
+
+def test_sim_vs_real_the_simulated_lab_predicts_ekf_icp_and_amcl_on_the_real_log(tmp_path):
+    """experiment sim-vs-real for ekf-icp and amcl: each one's median error and share within 10 cm
+    in the simulated Intel lab (scored at GMapping's instants, the reference's own error added) lie
+    within 30% of what it scores on the real log (today: +18% / -4% and +16% / -3%)."""
+    import dataclasses
+
+    scenario = load_scenario("sim-vs-real")
+    runs = tuple(run for run in scenario.runs if run.variant.split("/")[1] in ("ekf-icp", "amcl"))
+    scenario = dataclasses.replace(scenario, runs=runs, compare={**scenario.compare, "pairs": ["ekf-icp", "amcl"]})
+    summary, interrupted = run_scenario(scenario, tmp_path, progress=False, workers=2)
+    assert not interrupted and len(summary["runs"]) == 4
+    comparison = summary["comparison"]
+    assert len(comparison) == 4 and all(entry["within_tolerance"] for entry in comparison), comparison
+    rows = {row["variant"]: row for row in summary["runs"]}
+    assert rows["sim/ekf-icp"]["path_scored_poses"] >= 900 and rows["real/ekf-icp"]["scored_poses"] == 910
