@@ -140,3 +140,40 @@ def test_a_symmetric_room_is_never_claimed_with_confidence(tmp_path):
                              np.array(log.health))
     assert figures["tracking_while_wrong_max_s"] == 0.0
     assert setup.localizer.counters()["global_searches"] >= 1
+
+
+def _standing_off_by(offset, accepted_share: float, scans: int = 24):
+    """ekf-icp on a robot standing still in the default world, its estimate ``offset`` off the
+    truth with a covariance far tighter than that (it tracked a wrong minimum with confidence), and
+    the corrections it accepted lately explaining ``accepted_share`` of their scans. Returns the
+    estimates' errors per scan and the localizer."""
+    from duckiesim.localization.base import Measurement
+
+    setup = prepare(RunConfig(localizer="ekf-icp", duration=10.0))
+    simulation, localizer = setup.simulation, setup.localizer
+    frames = [simulation.advance_to_next_scan() for _ in range(scans)]
+    truth = frames[0].map_T_base
+    localizer.state = truth + np.asarray(offset)
+    localizer.cov = np.diag([0.01 ** 2, 0.01 ** 2, np.radians(0.5) ** 2])
+    localizer._accepted_share = accepted_share
+    errors, previous = [], 0.0
+    for frame in frames:
+        measurement = Measurement(stamp=frame.stamp, dt=frame.stamp - previous, ranges=frame.ranges,
+                                  sensor=setup.sensor, odom_T_base=frame.odom_T_base, cmd_vel=(0.0, 0.0))
+        previous = frame.stamp
+        estimate = localizer.step(measurement)
+        errors.append(float(np.hypot(*(estimate.map_T_base[:2] - frame.map_T_base[:2]))))
+    return np.array(errors), localizer
+
+
+def test_registrations_that_explain_the_scan_better_move_an_estimate_the_odometry_did_not_lead_astray():
+    """Standing still (no odometry to blame), 25 cm off and sure of it: the gate rejects the
+    registrations that find the truth; they explain nearly all of each scan, clearly more than the
+    corrections accepted lately (half), so after reanchor_after_s of agreeing ones the estimate is
+    moved to them. Had the accepted corrections fitted as well, the gate holds (a corridor's aliased
+    registrations fit no better than the tracked pose)."""
+    errors, localizer = _standing_off_by((0.25, 0.0, 0.0), accepted_share=0.5)
+    assert errors[0] > 0.2 and localizer.rejected >= 5  # gated out at first
+    assert localizer.reanchors == 1 and errors[-1] < 0.02
+    held, localizer = _standing_off_by((0.25, 0.0, 0.0), accepted_share=0.95)
+    assert localizer.reanchors == 0 and held[-1] > 0.2

@@ -106,6 +106,7 @@ class _ScanToMapEkf(Localizer):
         self._rejecting_s = 0.0  # ... of gate rejections
         self._step_dt = 0.0
         self._last_inlier_share = 0.0
+        self._accepted_share = None  # the inlier share of the corrections accepted lately (a moving mean)
         self._travel_m = self._turn_rad = 0.0  # odometry since the last accepted correction
 
     def step(self, measurement: Measurement) -> Estimate:
@@ -119,6 +120,10 @@ class _ScanToMapEkf(Localizer):
         self._turn_rad += abs(float(motion[2]))
         accepted, result = self._correct_or_relocalize(measurement.ranges, motion)
         self._last_inlier_share = 0.0 if result is None else float(result.inlier_share)
+        if accepted and result is not None:
+            share = float(result.inlier_share)
+            self._accepted_share = share if self._accepted_share is None else \
+                (1.0 - ACCEPTED_SHARE_WEIGHT) * self._accepted_share + ACCEPTED_SHARE_WEIGHT * share
         if accepted:
             self._since_accepted, self._consecutive_failures = 0.0, 0
             self._failing_s = self._rejecting_s = 0.0
@@ -460,7 +465,16 @@ class EkfIcpLocalizer(_ScanToMapEkf):
             + config.reanchor_error_m_per_rad * self._turn_rad
         allowed_rad = np.radians(config.reanchor_max_error_deg) + config.reanchor_error_rad_per_m * self._travel_m \
             + config.reanchor_error_rad_per_rad * self._turn_rad
-        if np.hypot(innovation[0], innovation[1]) > allowed_m or abs(innovation[2]) > allowed_rad:
+        distance, turn = float(np.hypot(innovation[0], innovation[1])), abs(float(innovation[2]))
+        odometry_explains = distance <= allowed_m and turn <= allowed_rad
+        # ... or the estimate, not the odometry, went astray: registrations that explain the scan
+        # clearly better than the corrections it accepted lately (a stretch of poorly mapped scans
+        # walked it onto a wrong minimum, which the better-fitting ones now disagree with)
+        explains_better = (self._accepted_share is not None
+                           and result.inlier_share >= self._accepted_share + config.reanchor_min_share_gain
+                           and distance <= config.reanchor_better_max_error_m
+                           and turn <= np.radians(config.reanchor_better_max_error_deg))
+        if not (odometry_explains or explains_better):
             return False
         prior_cov = self.cov
         self.cov = self.cov + np.diag(np.square(innovation))  # the error the prediction has shown
@@ -524,6 +538,9 @@ class EkfIcpLocalizer(_ScanToMapEkf):
         self._relocalized = True  # "uncertain" until a regular correction confirms it
         self.relocalizations += 1
         return True
+
+
+ACCEPTED_SHARE_WEIGHT = 0.2  # a new accepted correction's weight in the moving mean of their inlier shares
 
 
 def _compose(a_T_b, b_T_c) -> np.ndarray:

@@ -185,6 +185,15 @@ class LocalizerConfig:
     reanchor_max_error_deg: float = 2.0
     reanchor_error_rad_per_m: float = 0.1
     reanchor_error_rad_per_rad: float = 0.5
+    # ... or for any error up to reanchor_better_max_error_m / _deg when the registrations explain
+    # reanchor_min_share_gain more of the scan than the corrections accepted lately (their moving
+    # mean): the estimate, walked onto a wrong minimum by poorly mapped scans, is the one at fault.
+    # (Intel, held out: accepted registrations explaining 50-70% of the scans led the estimate 20 cm
+    # off, then ones explaining 80-89% said so for 4 s and were gated out.) A corridor's aliased
+    # registrations fit no better than the tracked pose, and a kidnapping moves the robot farther
+    reanchor_min_share_gain: float = 0.15
+    reanchor_better_max_error_m: float = 0.5
+    reanchor_better_max_error_deg: float = 10.0
     recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     # scan-to-map registration; its noise model's sensor and map fields left None are filled from
     # the robot's laser and the map at run preparation
@@ -211,7 +220,9 @@ class LocalizerConfig:
                            ("reanchor_max_disagreement_m", 1e3), ("reanchor_max_disagreement_deg", 180.0),
                            ("reanchor_max_error_m", 1e3), ("reanchor_error_per_m", 1e3),
                            ("reanchor_error_m_per_rad", 1e3), ("reanchor_max_error_deg", 180.0),
-                           ("reanchor_error_rad_per_m", 1e3), ("reanchor_error_rad_per_rad", 1e3)):
+                           ("reanchor_error_rad_per_m", 1e3), ("reanchor_error_rad_per_rad", 1e3),
+                           ("reanchor_min_share_gain", 1.0), ("reanchor_better_max_error_m", 1e3),
+                           ("reanchor_better_max_error_deg", 180.0)):
             _check("localization", name, getattr(self, name), 0.0, high)
 
 
