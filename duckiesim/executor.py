@@ -492,6 +492,13 @@ def _on_ray_node(task: Task, attachments: dict[str, bytes]) -> tuple[Outcome, di
 
             resolved = yaml.safe_load((local / "config.yaml").read_text())
             outputs.write_yaml(local / "config.yaml", {**resolved, setting: driver_map})
+        scratch_map = str(task.config.map) if attachments and setting == "map" else None
+        if scratch_map is not None and (local / "metrics.json").exists():  # a replay's metrics name its map too
+            figures = json.loads((local / "metrics.json").read_text())
+            if figures.get("map") == scratch_map:
+                outputs.write_json(local / "metrics.json", {**figures, "map": driver_map})
+            if outcome.metrics.get("map") == scratch_map:
+                outcome.metrics = {**outcome.metrics, "map": driver_map}
         root = local.parent if task.kind == "map" else local
         prefix = local.name if task.kind == "map" else ""
         files = {str(path.relative_to(root)): path.read_bytes() for path in sorted(root.rglob("*"))

@@ -40,19 +40,26 @@ def _experiment(tmp_path: Path, name: str, *options: str, text: str = SCENARIO) 
 
 
 def _same_results(first: Path, second: Path) -> int:
-    """Every run's files equal byte for byte, metrics.json equal but for timings; returns the runs."""
+    """Every run's files equal byte for byte, metrics.json equal but for timings; returns the runs.
+    The two output folders' own paths (a map the experiment built is named by where it lies) are
+    the same path in both."""
     names = sorted(str(p.relative_to(first)) for p in first.rglob("*") if p.is_file())
     assert names == sorted(str(p.relative_to(second)) for p in second.rglob("*") if p.is_file())
+
+    def read(root: Path, name: str) -> bytes:
+        payload = (root / name).read_bytes()
+        return payload.replace(str(root).encode(), b"OUT") if name.endswith((".json", ".yaml")) else payload
+
     runs = 0
     for name in names:
         if name.startswith("summary") or name.endswith("experiment.json"):
             continue
-        if name.endswith("metrics.json"):
-            a, b = (json.loads((root / name).read_text()) for root in (first, second))
+        if name.endswith("metrics.json") or (name.startswith("maps/") and name.endswith(".json")):
+            a, b = (json.loads(read(root, name)) for root in (first, second))
             assert {k: v for k, v in a.items() if k not in TIMING} == {k: v for k, v in b.items() if k not in TIMING}
-            runs += 1
+            runs += name.endswith("metrics.json")  # (a map's figures carry its wall time too)
         else:
-            assert (first / name).read_bytes() == (second / name).read_bytes(), name
+            assert read(first, name) == read(second, name), name
     summaries = [json.loads((root / "summary.json").read_text()) for root in (first, second)]
     for a, b in zip(summaries[0]["runs"], summaries[1]["runs"]):
         assert {k: v for k, v in a.items() if k not in TIMING | {"folder"}} == \
@@ -172,11 +179,17 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-@pytest.fixture
-def ray_cluster(tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def ray_cluster(tmp_path_factory):
     """A real local Ray cluster: a head process started as a user would (``ray start --head``),
     with token authentication (on by default since Ray 2.61): the head and this driver share a
-    token file, as every node of a real cluster does."""
+    token file, as every node of a real cluster does. One for the module: a Ray driver keeps the
+    first token it read, so a second cluster with another token could not be joined from here."""
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        yield from _ray_cluster(tmp_path_factory.mktemp("ray"), monkeypatch)
+
+
+def _ray_cluster(tmp_path, monkeypatch):
     import secrets
 
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'duckiesim[ray]')")
@@ -236,3 +249,26 @@ def test_a_bad_workers_count_exits_2(tmp_path, capsys, value):
     assert main(["experiment", "nominal", "--out", str(tmp_path / "out"), "--workers", value]) == 2
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "--workers" in error[0]
+
+
+def test_a_ray_cluster_replays_and_simulates_in_a_map_built_from_a_log_as_this_machine(tmp_path, ray_cluster):
+    """A mixed scenario (a replay and a simulated run, both in a map the scenario builds from the
+    Intel log): the map's files go along to the node with each task, replay and run alike, and the
+    results are this machine's."""
+    import ray
+
+    from duckiesim import resources
+    from tests.test_experiments import SIM_VS_REAL
+
+    root = resources.checkout_dir()
+    if root is None or not (root / "data" / "intel" / "intel.gfs.log.xz").is_file():
+        pytest.skip("no checkout with data/intel")
+    try:
+        remote = _experiment(tmp_path, "ray", "--ray", ray_cluster, text=SIM_VS_REAL)
+    finally:
+        ray.shutdown()
+    local = _experiment(tmp_path, "local", "--workers", "1", text=SIM_VS_REAL)
+    assert _same_results(local, remote) == 2
+    summary = json.loads((remote / "summary.json").read_text())
+    assert summary["execution"]["executor"] == f"Ray cluster at {ray_cluster}"
+    assert {entry["real_column"] for entry in summary["comparison"]} == {"ate_median_m", "within_10cm_share"}
