@@ -42,6 +42,7 @@ from duckiesim import limits, outputs, resources
 from duckiesim.config import RunConfig
 from duckiesim.errors import ConfigError, DuckiesimError
 from duckiesim.localization import registry
+from duckiesim.metrics import RECORDED_PATH_KEYS
 from duckiesim.sweep import mean_std_ci95, parse_sweep
 
 SCENARIO_KEYS = {"description", "run", "replay", "seeds", "variants", "columns", "isolate", "sweep", "compare"}
@@ -57,11 +58,8 @@ CPU_COLUMNS = ("localizer_cpu_ms_median", "localizer_cpu_ms_p95", "localizer_cpu
 HEALTH_COLUMNS = ("health_tracking_s", "health_uncertain_s", "health_lost_s", "odometry_drift_fraction",
                   "odometry_drift_m", "odometry_drift_yaw_deg", "collisions", "collision_s",
                   "first_collision_s")
-# a run along a recorded path, scored at the recording's instants (metrics.recorded_path_metrics)
-PATH_COLUMNS = ("path_scored_poses", "path_ate_median_m", "path_within_10cm_share", "path_beyond_30cm",
-                "path_yaw_rmse_deg", "path_ate_median_with_reference_error_m",
-                "path_within_10cm_with_reference_error_share")
-RUN_COLUMNS = SUMMARY_COLUMNS + KIDNAP_COLUMNS + CPU_COLUMNS + HEALTH_COLUMNS + PATH_COLUMNS
+# (+ a run along a recorded path, scored at the recording's instants: metrics.RECORDED_PATH_KEYS)
+RUN_COLUMNS = SUMMARY_COLUMNS + KIDNAP_COLUMNS + CPU_COLUMNS + HEALTH_COLUMNS + RECORDED_PATH_KEYS
 NEVER_COLUMNS = ("kidnap_noticed_after_s", "kidnap_recovered_after_s", "localized_after_s")
 # a replay's metrics (replay.summarize_replay); relations_* flatten its relations_estimate
 RELATION_COLUMNS = {"relations_used": "relations_used",
@@ -249,13 +247,12 @@ def _check_replays(scenario: "Scenario") -> None:
 def _check_in_a_log_world(scenario: "Scenario", run: Run) -> None:
     """A simulated run in a world the scenario builds from a log: its robot, its recorded path and
     its localizer's settings (the world itself is checked as it is built)."""
-    from duckiesim.robot import load_robot
-    from duckiesim.runner import localizer_settings
+    from duckiesim.runner import localizer_settings, robot_for
     from duckiesim.trajectories import recorded_path
 
     config = run.config
     try:
-        load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()}, config.laser)
+        robot_for(config)
         if Path(config.trajectory).suffix:
             recorded_path(config.trajectory)
         localizer_settings(config, registry.factory(config.localizer))
@@ -365,7 +362,7 @@ def load_scenario(name_or_path: str) -> Scenario:
                     run = dataclasses.replace(run, base_variant=str(variant["name"]), cell=cell)
                 runs.append(run)
     default_columns = {"replay": REPLAY_SUMMARY_COLUMNS, "run": SUMMARY_COLUMNS,
-                       "mixed": REPLAY_SUMMARY_COLUMNS + PATH_COLUMNS}[kind]
+                       "mixed": REPLAY_SUMMARY_COLUMNS + RECORDED_PATH_KEYS}[kind]
     columns = data.get("columns", list(default_columns))
     known_columns = {"replay": REPLAY_COLUMNS, "run": RUN_COLUMNS,
                      "mixed": tuple(dict.fromkeys(REPLAY_COLUMNS + RUN_COLUMNS))}[kind]

@@ -239,7 +239,7 @@ class _Schedule:
             self._origin[:] = world_T_laser[:3, 3]
             yaw_rate = float(data.cvel[self.root_body][2]) if self.swept else 0.0  # world z, at this state
             local = self._local
-            if self.jitter or yaw_rate:
+            if self.jitter or self.swept:  # (a reused buffer may hold the last cast's turned beams)
                 angles = self.angles + yaw_rate * self.offsets + jitter * self.jitter
                 np.cos(angles, out=local[:, 0])
                 np.sin(angles, out=local[:, 1])

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
-from duckiesim import se2
+from duckiesim import se2, stamp_matching
 
 NEES_BOUND_99 = float(chi2.ppf(0.99, 3))  # 11.34: 99% of a consistent 3-DoF filter's NEES lies below
 WITHIN_M = 0.10  # within_10cm_share: the share of poses this near the reference
@@ -195,33 +195,33 @@ def collision_metrics(stamps: np.ndarray, touching: np.ndarray, period: float, f
 
 
 REFERENCE_ERROR_DRAWS = 20
+RECORDED_PATH_KEYS = ("path_scored_poses", "path_ate_median_m", "path_within_10cm_share", "path_beyond_30cm",
+                      "path_yaw_rmse_deg", "path_ate_median_with_reference_error_m",
+                      "path_within_10cm_with_reference_error_share")
 
 
 def recorded_path_metrics(stamps, true_poses, est_poses, instants, tolerance_s: float, reference_stddev_m: float,
                           rng: np.random.Generator) -> dict:
     """A run along a recorded path scored as a replay of the recording is: at the recording's own
-    instants (``instants``, s of the run; each takes the step nearest it within ``tolerance_s``),
-    against the truth (``path_*``) and against the truth plus a reference's own error
+    instants (``instants``, s of the run; each takes the step nearest it within ``tolerance_s``;
+    ``stamps`` increasing, as a run's are), against the truth (``path_*``) and against the truth
+    plus a reference's own error
     (``path_*_with_reference_error``: Gaussian, ``reference_stddev_m`` per axis, the mean over
     REFERENCE_ERROR_DRAWS draws of ``rng``). A real log's figures are scored against a reference that
     carries such an error (GMapping's poses); a simulated run's truth carries none, so that is the
     like-for-like figure to set beside them."""
     stamps = np.asarray(stamps, dtype=float)
-    instants = np.asarray(instants, dtype=float)
-    empty = {"path_scored_poses": 0, "path_ate_median_m": None, "path_within_10cm_share": None,
-             "path_beyond_30cm": None, "path_yaw_rmse_deg": None, "path_ate_median_with_reference_error_m": None,
-             "path_within_10cm_with_reference_error_share": None}
+    empty = {**dict.fromkeys(RECORDED_PATH_KEYS), "path_scored_poses": 0}
     if len(stamps) == 0 or len(instants) == 0:
         return empty
-    after = np.clip(np.searchsorted(stamps, instants), 0, len(stamps) - 1)
-    before = np.maximum(after - 1, 0)
-    nearest = np.where(np.abs(stamps[before] - instants) <= np.abs(stamps[after] - instants), before, after)
-    scored = nearest[np.abs(stamps[nearest] - instants) <= tolerance_s]
+    nearest, gap = stamp_matching.nearest(stamps, instants)
+    scored = nearest[gap <= tolerance_s]
     if len(scored) == 0:
         return empty
-    errors = trajectory_errors(np.asarray(true_poses)[scored], np.asarray(est_poses)[scored])
+    true_poses, est_poses = np.asarray(true_poses)[scored], np.asarray(est_poses)[scored]
+    errors = trajectory_errors(true_poses, est_poses)
     position = errors.position_error_m
-    offset = np.asarray(est_poses)[scored, :2] - np.asarray(true_poses)[scored, :2]
+    offset = est_poses[:, :2] - true_poses[:, :2]
     medians, shares = [], []
     for _ in range(REFERENCE_ERROR_DRAWS):
         against_reference = np.hypot(*(offset - rng.normal(0.0, reference_stddev_m, offset.shape)).T)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from duckiesim import se2
+from duckiesim import se2, stamp_matching
 from duckiesim.errors import ConfigError
 
 DEFAULT_TOLERANCE_S = 0.01
@@ -143,11 +143,7 @@ def _match_ranges(reference: ReferenceTrajectory, log_ranges: np.ndarray, range_
 def _match_stamps(reference: ReferenceTrajectory, log_stamps: np.ndarray, tolerance_s: float) -> np.ndarray:
     """(len(log),) the reference pose nearest each log stamp within the tolerance, or -1."""
     order = np.argsort(reference.stamps, kind="stable")
-    stamps = reference.stamps[order]
-    right = np.clip(np.searchsorted(stamps, log_stamps), 0, len(stamps) - 1)
-    left = np.clip(right - 1, 0, len(stamps) - 1)
-    nearest = np.where(np.abs(stamps[left] - log_stamps) <= np.abs(stamps[right] - log_stamps), left, right)
-    gap = np.abs(stamps[nearest] - log_stamps)
+    nearest, gap = stamp_matching.nearest(reference.stamps[order], log_stamps)
     index = np.where(gap <= tolerance_s, order[nearest], -1)
     # one scan per pose: of the scans that chose a pose (repeated or near stamps), the nearest keeps it
     chosen = np.nonzero(index >= 0)[0]

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from duckiesim import se2
+from duckiesim import se2, stamp_matching
 from duckiesim.errors import ConfigError
 
 DEFAULT_TIME_TOLERANCE_S = 1e-4  # exact stamps (CARMEN prints microseconds); some logs have scans 1 ms apart
@@ -119,11 +119,8 @@ class _Trajectory:
 
     def nearest(self, query: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
         """(index, found): the nearest stamp's index, and whether it is within ``tolerance``."""
-        stamps = self.stamps
-        right = np.clip(np.searchsorted(stamps, query), 0, len(stamps) - 1)
-        left = np.clip(right - 1, 0, len(stamps) - 1)
-        index = np.where(np.abs(stamps[left] - query) <= np.abs(stamps[right] - query), left, right)
-        return index, np.abs(stamps[index] - query) <= tolerance
+        index, gap = stamp_matching.nearest(self.stamps, query)
+        return index, gap <= tolerance
 
     def poses_at(self, query: np.ndarray, tolerance: float, max_gap: float | None):
         """(poses (K, 3), how (K,) of 'nearest' | 'interpolated' | a reason it is missing)."""

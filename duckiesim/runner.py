@@ -288,15 +288,20 @@ def planned_driver(world: World, robot: RobotDescription, goal=None):
     return PurePursuit(points, route)
 
 
-def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:
-    """Build everything a run needs and check what only the parts together can tell (the
-    duration against the laser, a kidnap's target): every fault is found here, before any file."""
+def robot_for(config: RunConfig) -> RobotDescription:
+    """The run's robot: its description expanded, its laser as the sensor profile and rate say."""
     robot = load_robot(config.robot, config.robot_args, {k: Path(v) for k, v in config.packages.items()},
                        config.laser)
     laser = laser_effects.profile(config.sensor_profile).apply(robot.laser)
     if config.laser_rate_hz is not None:  # scans kept at this rate (a logger's, say), not the sensor's
         laser = dataclasses.replace(laser, update_rate=config.laser_rate_hz)
-    robot = dataclasses.replace(robot, laser=laser)
+    return dataclasses.replace(robot, laser=laser)
+
+
+def prepare(config: RunConfig, driver: Driver | None = None, localizer=None) -> Setup:
+    """Build everything a run needs and check what only the parts together can tell (the
+    duration against the laser, a kidnap's target): every fault is found here, before any file."""
+    robot = robot_for(config)
     effects = laser_effects.resolve_effects(config.sensor_profile, config.laser_effects)
     preflight.check_duration(config, robot.laser)
     start = None if config.start is None else np.array(config.start, dtype=float)

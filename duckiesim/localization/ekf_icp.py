@@ -120,11 +120,11 @@ class _ScanToMapEkf(Localizer):
         self._turn_rad += abs(float(motion[2]))
         accepted, result = self._correct_or_relocalize(measurement.ranges, motion)
         self._last_inlier_share = 0.0 if result is None else float(result.inlier_share)
-        if accepted and result is not None:
-            share = float(result.inlier_share)
-            self._accepted_share = share if self._accepted_share is None else \
-                (1.0 - ACCEPTED_SHARE_WEIGHT) * self._accepted_share + ACCEPTED_SHARE_WEIGHT * share
         if accepted:
+            if result is not None:  # (a relocalization has none)
+                share = self._last_inlier_share
+                self._accepted_share = share if self._accepted_share is None else \
+                    (1.0 - ACCEPTED_SHARE_WEIGHT) * self._accepted_share + ACCEPTED_SHARE_WEIGHT * share
             self._since_accepted, self._consecutive_failures = 0.0, 0
             self._failing_s = self._rejecting_s = 0.0
             self._travel_m = self._turn_rad = 0.0
