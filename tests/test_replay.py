@@ -306,3 +306,41 @@ def test_far_poses_are_put_to_the_relations():
     far = relations_at_far_poses(np.array([10.0, 20.0, 40.5, 70.0]), errors)
     assert far == {"beyond_10cm": 4, "beyond_10cm_checked_by_relations": 3,
                    "beyond_10cm_relations_agree_with_estimate": 2}
+
+
+def test_the_relations_put_each_far_pose_nearer_the_side_that_is_right():
+    # The truth; an estimate 1 cm east of it everywhere but 0.3 m off at one instant; a reference
+    # off 0.2 m at two others and 8 cm at a third. Where the relations put the robot, seen from the
+    # estimate at their other ends, says which of the two is off at each far pose, and the
+    # reference's share within 10 cm of those places is the most an estimate could score against it.
+    from duckiesim import se2
+    from duckiesim.relations import Relations
+    from duckiesim.replay import relations_put_poses
+
+    stamps = np.arange(0.0, 30.0, 0.5)
+    truth = np.column_stack([0.3 * stamps, 2.0 * np.sin(0.1 * stamps), 0.1 * stamps])
+    estimate = truth + np.array([0.01, 0.0, 0.0])
+    estimate[20, 1] += 0.3
+    reference = truth.copy()
+    reference[[10, 40], 0] += 0.2
+    reference[50, 1] -= 0.08
+    # relations from each even instant to the odd one 1.5 s later: the scored (even) instants are
+    # their first ends, their other ends the estimate's (odd) poses, all 1 cm east of the truth
+    starts = np.arange(0, len(stamps) - 3, 2)
+    relations = Relations(stamps[starts], stamps[starts + 3],
+                          np.array([se2.compose(se2.inverse(truth[i]), truth[i + 3]) for i in starts]))
+    scored = np.arange(0, len(stamps), 2)
+    figures = relations_put_poses(stamps, estimate, stamps[scored], estimate[scored], reference[scored], relations,
+                                  1e-4)
+    assert figures["relations_put_poses"] == len(starts)  # the last even instant is no relation's end
+    # far poses: 10 and 40 (the reference off), 20 (the estimate off); 50 is 8 cm off, not far
+    assert figures["beyond_10cm_put_by_relations"] == 3
+    assert figures["beyond_10cm_put_nearer_the_estimate"] == 2
+    assert figures["beyond_10cm_put_nearer_the_reference"] == 1
+    assert figures["relations_put_reference_within_10cm_share"] == pytest.approx(1 - 2 / len(starts))
+    assert figures["relations_put_estimate_within_10cm_share"] == pytest.approx(1 - 1 / len(starts))
+    # put 1 cm east of the truth: the estimate exactly there, the reference 1 cm off
+    assert figures["relations_put_estimate_median_m"] == pytest.approx(0.0, abs=1e-9)
+    assert figures["relations_put_reference_median_m"] == pytest.approx(0.01, abs=1e-9)
+    assert relations_put_poses(stamps, estimate, stamps[scored] + 0.25, estimate[scored], reference[scored],
+                               relations, 1e-4) == {"relations_put_poses": 0}
