@@ -142,15 +142,27 @@ def test_a_symmetric_room_is_never_claimed_with_confidence(tmp_path):
     assert setup.localizer.counters()["global_searches"] >= 1
 
 
-def _standing_off_by(offset, accepted_share: float, scans: int = 24):
+def _standing_off_by(offset, accepted_share: float, scans: int = 24, poorly_explained_every: int = 0):
     """ekf-icp on a robot standing still in the default world, its estimate ``offset`` off the
     truth with a covariance far tighter than that (it tracked a wrong minimum with confidence), and
-    the corrections it accepted lately explaining ``accepted_share`` of their scans. Returns the
-    estimates' errors per scan and the localizer."""
+    the corrections it accepted lately explaining ``accepted_share`` of their scans. With
+    ``poorly_explained_every`` N, every Nth registration says it explains only 30% of its scan.
+    Returns the estimates' errors per scan and the localizer."""
+    import dataclasses
+
     from duckiesim.localization.base import Measurement
 
     setup = prepare(RunConfig(localizer="ekf-icp", duration=10.0))
     simulation, localizer = setup.simulation, setup.localizer
+    if poorly_explained_every:
+        register, calls = localizer.registration.register, [0]
+
+        def sometimes_poor(*args, **kwargs):
+            calls[0] += 1
+            result = register(*args, **kwargs)
+            return dataclasses.replace(result, inlier_share=0.3) if calls[0] % poorly_explained_every == 0 else result
+
+        localizer.registration.register = sometimes_poor
     frames = [simulation.advance_to_next_scan() for _ in range(scans)]
     truth = frames[0].map_T_base
     localizer.state = truth + np.asarray(offset)
@@ -177,3 +189,16 @@ def test_registrations_that_explain_the_scan_better_move_an_estimate_the_odometr
     assert localizer.reanchors == 1 and errors[-1] < 0.02
     held, localizer = _standing_off_by((0.25, 0.0, 0.0), accepted_share=0.95)
     assert localizer.reanchors == 0 and held[-1] > 0.2
+
+
+def test_a_scan_the_map_explains_poorly_does_not_cut_a_streak_of_registrations_that_agree():
+    """The same, 25 cm off and sure of it, but every other registration explains only 30% of its
+    scan (a person walking by; on the Intel log, one such scan cut a streak that would have mended a
+    13 cm error): it gives no verdict either way, so the agreeing ones between still reanchor, after
+    the same reanchor_after_s of time."""
+    errors, localizer = _standing_off_by((0.25, 0.0, 0.0), accepted_share=0.5, poorly_explained_every=2)
+    assert errors[0] > 0.2 and localizer.rejected >= 5
+    assert localizer.reanchors == 1 and errors[-1] < 0.02
+    steady, _ = _standing_off_by((0.25, 0.0, 0.0), accepted_share=0.5)
+    moved, moved_steady = np.argmax(errors < 0.02), np.argmax(steady < 0.02)
+    assert abs(moved - moved_steady) <= 1  # the streak's time counts the poorly explained scans too

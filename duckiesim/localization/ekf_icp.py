@@ -441,7 +441,8 @@ class EkfIcpLocalizer(_ScanToMapEkf):
     def _reanchor(self, measured_map_T_base, result, jacobian) -> bool:
         config = self.config
         if result.inlier_share < config.reanchor_min_inlier_share or result.num_unconstrained:
-            self._reanchor_streak = None
+            if self._reanchor_streak is not None:  # a scan the map explains poorly gives no verdict: the
+                self._reanchor_streak[2] += self._step_dt  # streak goes on, its time with it
             return False
         odom = self._last_odom.copy()  # the odometry at this scan (the prediction just read it)
         streak = self._reanchor_streak

@@ -170,7 +170,7 @@ class LocalizerConfig:
     # gated out since the odometry noise became a random walk, so it changes nothing there
     soft_gate: bool = False
     reanchor_after_s: float = 0.3
-    reanchor_min_inlier_share: float = 0.6
+    reanchor_min_inlier_share: float = 0.6  # a gated-out scan explained less than this neither joins nor cuts a streak
     reanchor_max_disagreement_m: float = 0.05  # consecutive registrations agree within this ...
     reanchor_max_disagreement_deg: float = 2.0  # ... and this, after the odometry between them
     # ... and only for an error the odometry could have made since the last accepted correction:
