@@ -52,9 +52,10 @@ def test_map_mismatch_both_variants_within_3cm(tmp_path):
 def test_real_intel_ekf_icp_on_the_map_from_gmappings_poses_follows_gmapping(tmp_path):
     """The whole Intel log (13,631 scans) with ekf-icp in the map from all of GMapping's poses
     (experiment real-intel, variant reference-map/ekf-icp), against GMapping's 910 poses. Floors
-    with margin on today's figures (98.7% within 10 cm, median 2.1 cm, yaw RMSE 0.81 deg, NEES 1.9,
+    with margin on today's figures (98.8% within 10 cm, median 2.1 cm, yaw RMSE 0.80 deg, NEES 1.85,
     one relocalization, none beyond 30 cm, 0.3% of the log lost; relations 1.9 cm, 0.36 deg).
-    Issue 10's targets not met yet: >= 99.5% within 10 cm, and no pose beyond 30 cm."""
+    Issue 10's >= 99.5% within 10 cm is not met: the relations put GMapping's own poses within 10 cm
+    of where the robot was at 98.7% of the scored scans they reach (metrics relations_put_*)."""
     import dataclasses
 
     scenario = load_scenario("real-intel")
