@@ -644,11 +644,6 @@ def _cmd_replay(args) -> int:
         parts.append(f"of the {metrics['beyond_10cm']} poses beyond 10 cm, the relations agree with the estimate at "
                      f"{metrics['beyond_10cm_relations_agree_with_estimate']} of the "
                      f"{metrics['beyond_10cm_checked_by_relations']} they reach")
-    if metrics.get("relations_put_poses"):
-        parts.append(f"at the {metrics['relations_put_poses']} scored poses that are a relation's end, the relations "
-                     f"put the robot within 10 cm of the reference at "
-                     f"{100 * metrics['relations_put_reference_within_10cm_share']:.1f}% and of the estimate at "
-                     f"{100 * metrics['relations_put_estimate_within_10cm_share']:.1f}%")
     if result.out:
         parts.append(f"results in {result.out}")
     print("; ".join(parts), file=sys.stderr)

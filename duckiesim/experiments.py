@@ -79,10 +79,7 @@ REPLAY_COLUMNS = tuple(dict.fromkeys((
     "corrections_skipped", "reanchors", "global_searches", "localizer_faults", "relations_used",
     "localizer_cpu_ms_per_correction_median", "localizer_cpu_ms_per_correction_p95", "localizer_cpu_s_per_sim_s",
     "particles_mean", "peak_rss_mb", "realtime_factor", "beyond_10cm", "beyond_10cm_checked_by_relations",
-    "beyond_10cm_relations_agree_with_estimate", "relations_put_poses", "relations_put_estimate_median_m",
-    "relations_put_reference_median_m", "relations_put_estimate_within_10cm_share",
-    "relations_put_reference_within_10cm_share", "beyond_10cm_put_by_relations",
-    "beyond_10cm_put_nearer_the_estimate", "beyond_10cm_put_nearer_the_reference")))
+    "beyond_10cm_relations_agree_with_estimate")))
 REPLAY_RUN_KEYS = ("localizer", "initial_pose", "localization", "amcl", "localizer_options")  # RunConfig's
 LOG_MAP_KEYS = ("from_log", "poses", "scans", "first_scans", "every", "relations", "mapping")
 MAPS_FOLDER = "maps"  # OUT/<scenario>/maps/: the maps a replay scenario builds from logs

@@ -219,42 +219,6 @@ def relation_errors(stamps, poses, relations: Relations, time_tolerance_s: float
                           float(time_tolerance_s))
 
 
-def positions_put_by_relations(stamps, poses, relations: Relations, at_stamps,
-                               time_tolerance_s: float = DEFAULT_TIME_TOLERANCE_S) -> tuple[np.ndarray, np.ndarray]:
-    """Where the relations put the robot at each of ``at_stamps`` (Q,), seen from a trajectory
-    (``stamps`` (N,), ``poses`` (N, 3)): a relation with one end within ``time_tolerance_s`` of the
-    instant and its other end matched to the trajectory puts the robot at the other end's pose
-    composed with the relation's motion (inverted when the instant is the relation's first end).
-    Returns the (Q, 2) median of those positions, NaN where no relation puts one, and (Q,) how many.
-    The positions carry the trajectory's own error at the other ends (its position, and its yaw
-    times the relation's length), so they test the instant's pose of another trajectory (a
-    reference) independently of that other trajectory's poses."""
-    at_stamps = np.asarray(at_stamps, dtype=float)
-    trajectory = _Trajectory(stamps, poses)
-    start, how_start = trajectory.poses_at(relations.t1, time_tolerance_s, None)
-    end, how_end = trajectory.poses_at(relations.t2, time_tolerance_s, None)
-    delta = relations.delta
-    put_at_t2 = np.column_stack(se2.compose(start.T, delta.T))[:, :2]
-    put_at_t1 = np.column_stack(se2.compose(end.T, np.column_stack(se2.inverse(delta.T)).T))[:, :2]
-    positions = np.full((len(at_stamps), 2), np.nan)
-    counts = np.zeros(len(at_stamps), dtype=int)
-    if not len(at_stamps):
-        return positions, counts
-    order = np.argsort(at_stamps, kind="stable")
-    sorted_at = at_stamps[order]
-    candidates: list[list[np.ndarray]] = [[] for _ in at_stamps]
-    for ends, other_matched, put in ((relations.t1, how_end == "nearest", put_at_t1),
-                                     (relations.t2, how_start == "nearest", put_at_t2)):
-        index, gap = stamp_matching.nearest(sorted_at, ends)
-        for relation in np.nonzero((gap <= time_tolerance_s) & other_matched)[0]:
-            candidates[order[index[relation]]].append(put[relation])
-    for query, found in enumerate(candidates):
-        if found:
-            positions[query] = np.median(np.array(found), axis=0)
-            counts[query] = len(found)
-    return positions, counts
-
-
 @dataclass(frozen=True)
 class TimeOffsetEstimate:
     """The constant offset (relation stamp = trajectory stamp + offset) that makes the most

@@ -396,8 +396,6 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
             if scored.any():
                 error = np.hypot(*(estimates[scored, :2] - reference[scored, :2]).T)
                 metrics.update(relations_at_far_poses(stamps[scored][error > WITHIN_M], estimate_relations))
-                metrics.update(relations_put_poses(stamps, estimates, stamps[scored], estimates[scored],
-                                                   reference[scored], setup.relations, tolerance))
             have = np.isfinite(reference[:, 0])
             if have.any():  # the reference has poses at some scans only: the estimate there too, like for like
                 metrics["relations_reference"] = relation_errors(stamps[have], reference[have], setup.relations,
@@ -424,34 +422,6 @@ def relations_at_far_poses(far_stamps, estimate_relations) -> dict:
         agree += int(np.median(errors[near]) <= RELATION_AGREE_M)
     return {"beyond_10cm": int(len(far_stamps)), "beyond_10cm_checked_by_relations": checked,
             "beyond_10cm_relations_agree_with_estimate": agree}
-
-
-def relations_put_poses(stamps, estimates, scored_stamps, scored_estimates, scored_reference, relations,
-                        tolerance_s: float) -> dict:
-    """Where the relations put the robot at the scored instants that are a relation's end, seen
-    from the estimate at the relations' other ends (``relations.positions_put_by_relations``): how
-    far the estimate's and the reference's own poses there are from it. The reference's share
-    within WITHIN_M is about the most any estimate can score within WITHIN_M of that reference: a
-    pose the relations put farther from the reference is one where the reference is off. The far
-    poses (beyond WITHIN_M of the reference) at a relation's end are counted by the side the
-    relations put the robot nearer to."""
-    from duckiesim.relations import positions_put_by_relations
-
-    put, counts = positions_put_by_relations(stamps, estimates, relations, scored_stamps, tolerance_s)
-    checked = counts > 0
-    if not checked.any():
-        return {"relations_put_poses": 0}
-    estimate_off = np.hypot(*(scored_estimates[checked, :2] - put[checked]).T)
-    reference_off = np.hypot(*(scored_reference[checked, :2] - put[checked]).T)
-    far = np.hypot(*(scored_estimates[checked, :2] - scored_reference[checked, :2]).T) > WITHIN_M
-    return {"relations_put_poses": int(checked.sum()),
-            "relations_put_estimate_median_m": float(np.median(estimate_off)),
-            "relations_put_reference_median_m": float(np.median(reference_off)),
-            "relations_put_estimate_within_10cm_share": float(np.mean(estimate_off <= WITHIN_M)),
-            "relations_put_reference_within_10cm_share": float(np.mean(reference_off <= WITHIN_M)),
-            "beyond_10cm_put_by_relations": int(far.sum()),
-            "beyond_10cm_put_nearer_the_estimate": int(np.sum(far & (estimate_off < reference_off))),
-            "beyond_10cm_put_nearer_the_reference": int(np.sum(far & (reference_off <= estimate_off)))}
 
 
 def _resolved_config(setup: ReplaySetup) -> dict:

@@ -8,13 +8,11 @@ replay:
 seeds: [0]
 columns: [scored_poses, ate_median_m, ate_rmse_m, ate_max_m, within_10cm_share, beyond_30cm, yaw_rmse_deg, nees_mean,
           relocalizations, health_lost_share, relations_translational_mean_m, relations_translational_std_m,
-          relations_rotational_mean_deg, relations_rotational_std_deg, relations_put_reference_within_10cm_share,
-          relations_put_estimate_within_10cm_share, localizer_cpu_ms_median, localizer_cpu_ms_p95, wall_seconds]
+          relations_rotational_mean_deg, relations_rotational_std_deg, localizer_cpu_ms_median, localizer_cpu_ms_p95,
+          wall_seconds]
 # The maps from GMapping's poses take the raw log's scans at them (the same ranges as its corrected
 # log's, so the same map), stamped with the raw log's times: the relations score the map's own poses
-# (the 90 relations between two of GMapping's 910 scans). relations_put_*: at the scored scans that
-# are a relation's end, the shares of GMapping's and of the estimate's poses within 10 cm of where
-# the relations put the robot (seen from the estimate at their other ends).
+# (the 90 relations between two of GMapping's 910 scans).
 # held-out: the map from GMapping's even poses, scored on its odd ones. front-end-map: the front end
 # starts at the odometry's pose at the first scan, so its map frame is the odometry's: the localizer
 # is told that pose (the reference's first pose is GMapping's frame, 13 cm and 6 degrees away).

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from duckiesim.errors import ConfigError
-from duckiesim.relations import (Relations, estimate_time_offset, load_relations, positions_put_by_relations,
-                                 relation_errors)
+from duckiesim.relations import Relations, estimate_time_offset, load_relations, relation_errors
 
 FR079 = Path("/work/shared/datasets/fr079-gmapping")
 INTEL = Path("/work/shared/datasets/intel")
@@ -113,41 +112,6 @@ def test_relations_that_match_nothing_are_counted_and_say_so():
                 "rotational_std_deg", "rotational_sq_std_deg2"):
         assert summary[key] is None
     assert "no relation matched" in summary["note"]
-
-
-def test_where_the_relations_put_the_robot_seen_from_a_trajectory():
-    relations = _relations(STAMPS, POSES)  # 0->1, 1->2, 2->3, 3->4, 4->5, 0->5
-    # exact poses at the other ends put every end exactly, from either side of a relation
-    put, counts = positions_put_by_relations(STAMPS, POSES, relations, STAMPS)
-    np.testing.assert_allclose(put, POSES[:, :2], atol=1e-12)
-    assert counts.tolist() == [2, 2, 2, 2, 2, 2]
-    # pose 2 off 0.3 m in the trajectory: the ends it is the other end of (1 and 3) each get one
-    # relation put 0.3 m off beside an exact one, the median of the two 0.15 m off; pose 2 itself
-    # is put where the truth is, by its neighbours
-    shifted = POSES.copy()
-    shifted[2, 1] += 0.3
-    put, _ = positions_put_by_relations(STAMPS, shifted, relations, STAMPS)
-    np.testing.assert_allclose(put[2], POSES[2, :2], atol=1e-12)
-    np.testing.assert_allclose(put[[1, 3], 1] - POSES[[1, 3], 1], [0.15, 0.15], atol=1e-12)
-    np.testing.assert_allclose(np.delete(put, [1, 3], axis=0), np.delete(POSES[:, :2], [1, 3], axis=0), atol=1e-12)
-    # a heading error at the other end turns the motion seen from it: pose 0 turned by 0.1 rad puts
-    # pose 1 (1 m ahead along 0) at (cos 0.1, sin 0.1), and pose 5 by the same turn about pose 0
-    turned = POSES.copy()
-    turned[0, 2] += 0.1
-    only_from_0 = Relations(t1=np.array([0.0, 0.0]), t2=np.array([1.0, 5.0]),
-                            delta=np.array([_between(POSES[0], POSES[1]), _between(POSES[0], POSES[5])]))
-    put, counts = positions_put_by_relations(STAMPS, turned, only_from_0, np.array([1.0, 5.0, 0.0, 2.0]))
-    c, s = math.cos(0.1), math.sin(0.1)
-    np.testing.assert_allclose(put[0], [c, s], atol=1e-12)
-    np.testing.assert_allclose(put[1], [c * POSES[5, 0] - s * POSES[5, 1], s * POSES[5, 0] + c * POSES[5, 1]],
-                               atol=1e-12)
-    assert counts.tolist() == [1, 1, 2, 0]
-    np.testing.assert_allclose(put[2], POSES[0, :2], atol=1e-12)  # pose 0 itself, put back from 1 and 5, exact
-    assert np.isnan(put[3]).all()  # 2 is no end of these relations
-    # an instant farther than the tolerance from every end gets nothing; unsorted instants keep their order
-    put, counts = positions_put_by_relations(STAMPS, POSES, relations, np.array([3.0, 2.5, 1.0]), 1e-3)
-    assert counts.tolist() == [2, 0, 2] and np.isnan(put[1]).all()
-    np.testing.assert_allclose(put[[0, 2]], POSES[[3, 1], :2], atol=1e-12)
 
 
 def test_time_offset_on_a_synthetic_run():

@@ -54,8 +54,8 @@ def test_real_intel_ekf_icp_on_the_map_from_gmappings_poses_follows_gmapping(tmp
     (experiment real-intel, variant reference-map/ekf-icp), against GMapping's 910 poses. Floors
     with margin on today's figures (98.8% within 10 cm, median 2.1 cm, yaw RMSE 0.80 deg, NEES 1.85,
     one relocalization, none beyond 30 cm, 0.3% of the log lost; relations 1.9 cm, 0.36 deg).
-    Issue 10's >= 99.5% within 10 cm is not met: the relations put GMapping's own poses within 10 cm
-    of where the robot was at 98.7% of the scored scans they reach (metrics relations_put_*)."""
+    Issue 10's >= 99.5% within 10 cm is not met (at 9 of the 11 poses beyond 10 cm the relations
+    agree with the estimate's motion)."""
     import dataclasses
 
     scenario = load_scenario("real-intel")
