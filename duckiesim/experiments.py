@@ -254,8 +254,7 @@ def _check_in_a_log_world(scenario: "Scenario", run: Run) -> None:
     config = run.config
     try:
         robot_for(config)
-        if Path(config.trajectory).suffix:
-            recorded_path(config.trajectory)
+        recorded_path(config.trajectory)  # (None for anything but a recorded path's file)
         localizer_settings(config, registry.factory(config.localizer))
     except DuckiesimError as error:
         raise type(error)(f"{scenario.path}: variant {run.variant!r}, seed {run.seed}: {error}") from None
@@ -304,13 +303,13 @@ def load_scenario(name_or_path: str) -> Scenario:
     if kind == "mixed" and not has_variants:
         raise ConfigError(f"{path}: a scenario with both 'run' and 'replay' lists variants, each setting one of them")
     variants = data.get("variants") or [{"name": "default", kind: {}}]
-    if kind == "mixed" and isinstance(variants, list):
+    if not isinstance(variants, list):
+        raise ConfigError(f"{path}: 'variants' must be a list")
+    if kind == "mixed":
         for section in ("run", "replay"):
             if not any(isinstance(variant, dict) and section in variant for variant in variants):
                 raise ConfigError(f"{path}: '{section}' is given but no variant sets '{section}' (each variant "
                                   f"sets one of them)")
-    if not isinstance(variants, list):
-        raise ConfigError(f"{path}: 'variants' must be a list")
     swept = parse_sweep(data["sweep"], str(path)) if "sweep" in data else None
     cells = swept.cells if swept is not None else (None,)
     if len(variants) * len(seeds) * len(cells) > limits.MAX_SCENARIO_RUNS:
@@ -373,8 +372,8 @@ def load_scenario(name_or_path: str) -> Scenario:
         if column not in known_columns:
             raise ConfigError(f"{path}: columns: unknown {configuration.show(column)} (known"
                               f"{' for a replay' if kind == 'replay' else ''}: {', '.join(known_columns)})")
-    compare = _compare_spec(data["compare"], columns, names_of(variants), path) if "compare" in data else None
-    names = [v["name"] for v in variants]
+    names = [str(v["name"]) for v in variants]
+    compare = _compare_spec(data["compare"], columns, names, path) if "compare" in data else None
     if len(set(names)) != len(names):
         raise ConfigError(f"{path}: variant names must be unique")
     folders = {tuple(run.variant.split("/")) + (f"seed{run.seed}",) for run in runs}
@@ -385,7 +384,7 @@ def load_scenario(name_or_path: str) -> Scenario:
                                   f"folder {'/'.join(folder)}: rename a variant")
     if replays.maps:
         for name in names:
-            if str(name).split("/")[0] == MAPS_FOLDER:
+            if name.split("/")[0] == MAPS_FOLDER:
                 raise ConfigError(f"{path}: variant {name!r}: the folder {MAPS_FOLDER}/ holds the maps built from "
                                   f"logs: rename the variant")
     isolate = data.get("isolate", False)
@@ -398,10 +397,6 @@ def load_scenario(name_or_path: str) -> Scenario:
                                   f"columns ({', '.join(columns)})")
     return Scenario(path.stem, path, str(data.get("description", "")), tuple(runs), tuple(columns), isolate, kind,
                     tuple(replays.maps.values()), tuple(replays.files), swept, compare)
-
-
-def names_of(variants: list) -> list[str]:
-    return [str(variant["name"]) for variant in variants]
 
 
 def _compare_spec(spec, columns: list, names: list[str], path: Path) -> dict:
