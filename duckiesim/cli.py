@@ -644,6 +644,11 @@ def _cmd_replay(args) -> int:
         parts.append(f"of the {metrics['beyond_10cm']} poses beyond 10 cm, the relations agree with the estimate at "
                      f"{metrics['beyond_10cm_relations_agree_with_estimate']} of the "
                      f"{metrics['beyond_10cm_checked_by_relations']} they reach")
+    if metrics.get("map_at_reference_scans"):
+        parts.append(f"the map at the reference's poses: {metrics['map_at_reference_beyond_10cm']} of "
+                     f"{metrics['map_at_reference_scans']} scans beyond 10 cm ({metrics['map_at_reference_failed']} "
+                     f"not registered), {metrics.get('beyond_10cm_where_map_at_reference_is_too', 0)} of them where "
+                     "the estimate is beyond 10 cm too")
     if result.out:
         parts.append(f"results in {result.out}")
     print("; ".join(parts), file=sys.stderr)

@@ -79,7 +79,8 @@ REPLAY_COLUMNS = tuple(dict.fromkeys((
     "corrections_skipped", "reanchors", "global_searches", "localizer_faults", "relations_used",
     "localizer_cpu_ms_per_correction_median", "localizer_cpu_ms_per_correction_p95", "localizer_cpu_s_per_sim_s",
     "particles_mean", "peak_rss_mb", "realtime_factor", "beyond_10cm", "beyond_10cm_checked_by_relations",
-    "beyond_10cm_relations_agree_with_estimate")))
+    "beyond_10cm_relations_agree_with_estimate", "map_at_reference_median_m", "map_at_reference_within_10cm_share",
+    "map_at_reference_beyond_10cm", "map_at_reference_failed", "beyond_10cm_where_map_at_reference_is_too")))
 REPLAY_RUN_KEYS = ("localizer", "initial_pose", "localization", "amcl", "localizer_options")  # RunConfig's
 LOG_MAP_KEYS = ("from_log", "poses", "scans", "first_scans", "every", "relations", "mapping")
 MAPS_FOLDER = "maps"  # OUT/<scenario>/maps/: the maps a replay scenario builds from logs

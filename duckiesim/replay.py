@@ -16,7 +16,9 @@ reference.tum estimate.tum`` compares like with like), ``metrics.json`` (last), 
 
 Scoring against a reference (a SLAM solution, not the truth): the errors are the estimate's
 against the reference's poses at the scans it covers; the NEES adds the reference's own
-uncertainty (``reference_stddev_m``, ``reference_stddev_deg``) to the filter's covariance.
+uncertainty (``reference_stddev_m``, ``reference_stddev_deg``) to the filter's covariance; the map
+at the reference (``map_agreement``) says at which scored scans the map itself puts the scan far
+from the reference's pose.
 """
 
 from __future__ import annotations
@@ -378,6 +380,7 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
             error = np.hypot(*(estimates[scored, :2] - reference[scored, :2]).T)
             good = np.nonzero((health[scored] == "tracking") & (error < RECOVERED_M))[0]
             metrics["localized_after_s"] = float(stamps[scored][good[0]] - stamps[0]) if len(good) else None
+            metrics.update(map_at_reference_figures(setup, records, scored, error > WITHIN_M))
             odometry = setup.odometry_in_map()[:count]
             odometry_error = np.hypot(*(odometry[scored, :2] - reference[scored, :2]).T)
             metrics.update({"odometry_ate_rmse_m": float(np.sqrt(np.mean(odometry_error ** 2))),
@@ -403,6 +406,22 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
                 metrics["relations_estimate_at_reference_scans"] = relation_errors(
                     stamps[have], estimates[have], setup.relations, tolerance).summary()
     return metrics
+
+
+def map_at_reference_figures(setup: ReplaySetup, records: RunLog, scored: np.ndarray, far: np.ndarray) -> dict:
+    """map_agreement at the scored scans: where the map puts each of them started at the reference's
+    pose (with the registration of the run's ``localization.registration`` settings, whatever the
+    localizer), and at how many of the estimate's far poses (``far``, over the scored) it is far too."""
+    from duckiesim.localization.ekf_icp import map_registration
+    from duckiesim.map_agreement import map_at_reference
+
+    sensor = setup.log.sensor
+    registration, _ = map_registration(setup.config.localization.registration, sensor, setup.localization_map)
+    steps = np.flatnonzero(scored)
+    found = map_at_reference(registration, sensor.base_T_laser, sensor.angles, float(sensor.range_max),
+                             np.array(records.map_T_base)[steps], setup.log.ranges[setup.indices[steps]],
+                             reference_covariance(setup.options))
+    return found.summary(far)
 
 
 def relations_at_far_poses(far_stamps, estimate_relations) -> dict:

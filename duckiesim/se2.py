@@ -30,6 +30,13 @@ def compose(a_T_b, b_T_c) -> np.ndarray:
     return np.array([ax + c * bx - s * by, ay + s * bx + c * by, wrap_angle(ayaw + byaw)])
 
 
+def compose_jacobian(a_T_b, b_T_c) -> np.ndarray:
+    """(3, 3) d compose(a_T_b, b_T_c) / d a_T_b, for a fixed b_T_c (a base pose's to its laser's)."""
+    bx, by = float(b_T_c[0]), float(b_T_c[1])
+    c, s = math.cos(a_T_b[2]), math.sin(a_T_b[2])
+    return np.array([[1.0, 0.0, -s * bx - c * by], [0.0, 1.0, c * bx - s * by], [0.0, 0.0, 1.0]])
+
+
 def inverse(a_T_b) -> np.ndarray:
     """b_T_a from a_T_b."""
     x, y, yaw = a_T_b

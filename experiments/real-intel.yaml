@@ -9,7 +9,7 @@ seeds: [0]
 columns: [scored_poses, ate_median_m, ate_rmse_m, ate_max_m, within_10cm_share, beyond_30cm, yaw_rmse_deg, nees_mean,
           relocalizations, health_lost_share, relations_translational_mean_m, relations_translational_std_m,
           relations_rotational_mean_deg, relations_rotational_std_deg, localizer_cpu_ms_median, localizer_cpu_ms_p95,
-          wall_seconds]
+          wall_seconds, beyond_10cm, map_at_reference_within_10cm_share, beyond_10cm_where_map_at_reference_is_too]
 # The maps from GMapping's poses take the raw log's scans at them (the same ranges as its corrected
 # log's, so the same map), stamped with the raw log's times: the relations score the map's own poses
 # (the 90 relations between two of GMapping's 910 scans).

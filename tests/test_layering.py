@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "duckiesim"
-CORE = ["se2", "stamp_matching", "relations", "posegraph", "graphslam", "logs.base", "logs.carmen", "logs.rosbag", "scan", "maps", "mapping", "slam", "metrics", "errors", "outputs", "limits", "yamlio", "compiled",
+CORE = ["se2", "stamp_matching", "relations", "posegraph", "graphslam", "logs.base", "logs.carmen", "logs.rosbag", "scan", "maps", "mapping", "slam", "metrics", "map_agreement", "errors", "outputs", "limits", "yamlio", "compiled",
         *(f"localization.{path.stem}" for path in sorted((PACKAGE / "localization").glob("*.py"))
           if path.stem != "__init__")]
 FORBIDDEN_PACKAGES = ("mujoco", "rerun", "matplotlib", "tqdm")

@@ -144,6 +144,17 @@ def test_ekf_icp_follows_gmapping_on_the_held_out_poses(replayed):
     assert metrics["odometry_ate_rmse_m"] > 0.5  # odometry alone drifts: the filter is doing the work
 
 
+def test_the_map_at_the_reference_places_gmappings_scans_near_gmappings_poses(replayed):
+    # each of the 14 scored scans registered from GMapping's own pose: the map from GMapping's other
+    # poses puts it within centimetres of that pose (a mirrored fan or a map in another frame would
+    # move them by decimetres, or fail to register them)
+    metrics = json.loads((replayed / "metrics.json").read_text())
+    assert metrics["map_at_reference_scans"] == metrics["scored_poses"] == 14
+    assert metrics["map_at_reference_failed"] == 0 and metrics["map_at_reference_beyond_10cm"] == 0
+    assert metrics["map_at_reference_median_m"] < 0.04 and metrics["map_at_reference_within_10cm_share"] == 1.0
+    assert metrics["beyond_10cm_where_map_at_reference_is_too"] == 0
+
+
 def test_the_same_seed_gives_the_same_bytes_and_config_yaml_replays_it(replayed, tmp_path):
     again = tmp_path / "again"
     assert main(["replay", "--config", str(replayed / "config.yaml"), "--out", str(again), *QUIET]) == 0

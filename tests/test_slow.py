@@ -55,7 +55,8 @@ def test_real_intel_ekf_icp_on_the_map_from_gmappings_poses_follows_gmapping(tmp
     with margin on today's figures (98.8% within 10 cm, median 2.1 cm, yaw RMSE 0.80 deg, NEES 1.85,
     one relocalization, none beyond 30 cm, 0.3% of the log lost; relations 1.9 cm, 0.36 deg).
     Issue 10's >= 99.5% within 10 cm is not met (at 9 of the 11 poses beyond 10 cm the relations
-    agree with the estimate's motion)."""
+    agree with the estimate's motion; at 5 of them the map itself, registered from GMapping's own
+    pose, puts GMapping's scan beyond 10 cm of it: 7 of 907 scans, 99.2% within)."""
     import dataclasses
 
     scenario = load_scenario("real-intel")
@@ -70,6 +71,7 @@ def test_real_intel_ekf_icp_on_the_map_from_gmappings_poses_follows_gmapping(tmp
     assert row["yaw_rmse_deg"] <= 1.0 and 1.0 <= row["nees_mean"] <= 6.0
     assert row["relocalizations"] <= 3 and row["health_lost_share"] <= 0.02
     assert row["relations_translational_mean_m"] <= 0.03 and row["relations_rotational_mean_deg"] <= 0.6
+    assert row["map_at_reference_within_10cm_share"] >= 0.98 and row["beyond_10cm"] <= 30
 
 
 def test_sim_vs_real_the_simulated_lab_predicts_ekf_icp_and_amcl_on_the_real_log(tmp_path):

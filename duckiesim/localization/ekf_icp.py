@@ -38,7 +38,7 @@ from duckiesim.errors import ConfigError
 from duckiesim.localization import ekf, ekf_kernel
 from duckiesim.localization.base import Drawables, Estimate, Localizer, LocalizerContext, Measurement
 from duckiesim.localization.deskew import deskew
-from duckiesim.localization.registration import get_registration
+from duckiesim.localization.registration import RegistrationConfig, ScanToMapRegistration, get_registration
 from duckiesim.localization.settings import LocalizerConfig
 from duckiesim.maps import beams_through_walls, grid_to_points
 from duckiesim.scan import scan_to_points
@@ -51,6 +51,20 @@ USE_KERNEL = ekf_kernel.AVAILABLE
 def _floats(values) -> list:
     """A pose or small vector as Python floats (ndarray.tolist is the quick way)."""
     return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
+
+
+def map_registration(config: RegistrationConfig, sensor, localization_map) -> tuple[ScanToMapRegistration, np.ndarray]:
+    """(registration, map points (M, 2)): the scan-to-map registration on ``localization_map`` (a
+    ``base.LocalizationMap``) for ``sensor``'s scans, as ekf-icp registers them."""
+    grid = localization_map.grid
+    # a grid built from laser scans has its surfaces about one range stddev (of the laser that
+    # built it) toward free space
+    map_points = grid_to_points(grid, surface_offset_m=localization_map.surface_pull_back_m)
+    # one noise figure for every beam: the declared noise at half the range (a noise growing with
+    # range sized at 1 cm gated a low-cost unit's far half out: lost for 7 s of 60)
+    resolved = config.resolved(sensor.noise_stddev_at(0.5 * sensor.range_max), grid.resolution,
+                               localization_map.surface_stddev_m)
+    return get_registration(resolved, map_points), map_points
 
 
 class _ScanToMapEkf(Localizer):
@@ -72,16 +86,7 @@ class _ScanToMapEkf(Localizer):
         self._range_max = float(context.sensor.range_max)
         localization_map = context.map
         self.grid = localization_map.grid
-        # a grid built from laser scans has its surfaces about one range stddev (of the laser that
-        # built it) toward free space
-        self.map_points = grid_to_points(self.grid, surface_offset_m=localization_map.surface_pull_back_m)
-        self.registration = get_registration(
-            # one noise figure for every beam: the declared noise at half the range (a noise growing
-            # with range sized at 1 cm gated a low-cost unit's far half out: lost for 7 s of 60)
-            config.registration.resolved(context.sensor.noise_stddev_at(0.5 * context.sensor.range_max),
-                                         self.grid.resolution,
-                                         localization_map.surface_stddev_m),
-            self.map_points)
+        self.registration, self.map_points = map_registration(config.registration, context.sensor, localization_map)
         self._extent = _map_extent(self.map_points)
         self._last_odom = np.asarray(context.initial_odom_T_base, dtype=float)
         self.applied = 0
@@ -192,10 +197,7 @@ class _ScanToMapEkf(Localizer):
         return np.array(ekf.between(self._last_odom, odom_T_base))  # se2.between, in floats
 
     def _laser_jacobian(self, map_T_base: np.ndarray) -> np.ndarray:
-        """d(map_T_laser) / d(map_T_base) for a fixed extrinsic."""
-        lx, ly, _ = self.base_T_laser
-        c, s = math.cos(map_T_base[2]), math.sin(map_T_base[2])
-        return np.array([[1.0, 0.0, -s * lx - c * ly], [0.0, 1.0, c * lx - s * ly], [0.0, 0.0, 1.0]])
+        return se2.compose_jacobian(map_T_base, self.base_T_laser)  # d(map_T_laser) / d(map_T_base)
 
     def _scan_points(self, ranges: np.ndarray) -> np.ndarray:
         """scan.scan_to_points with the beams' directions computed once; (M, 2), stored as (2, M)
