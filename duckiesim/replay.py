@@ -416,7 +416,8 @@ def map_at_reference_figures(setup: ReplaySetup, records: RunLog, scored: np.nda
     from duckiesim.map_agreement import map_at_reference
 
     sensor = setup.log.sensor
-    registration, _ = map_registration(setup.config.localization.registration, sensor, setup.localization_map)
+    registration, _ = map_registration(setup.config.localization.registration, sensor, setup.localization_map,
+                                       reuse=getattr(setup.localizer, "registration", None))
     steps = np.flatnonzero(scored)
     found = map_at_reference(registration, sensor.base_T_laser, sensor.angles, float(sensor.range_max),
                              np.array(records.map_T_base)[steps], setup.log.ranges[setup.indices[steps]],

@@ -94,3 +94,15 @@ def test_compose_jacobian_is_the_derivative_of_compose():
             se2.wrap_angle(se2.compose(a_T_b + step * unit, b_T_c) - se2.compose(a_T_b - step * unit, b_T_c))
             / (2 * step) for unit in np.eye(3)])
         np.testing.assert_allclose(se2.compose_jacobian(a_T_b, b_T_c), numeric, atol=1e-6)
+
+
+def test_map_registration_reuses_only_the_very_registration_it_would_build(room):
+    grid, sensor, registration = room
+    settings = LocalizerConfig().registration
+    localization_map = LocalizationMap(grid, "room")
+    assert map_registration(settings, sensor, localization_map, reuse=registration)[0] is registration
+    other = dataclasses.replace(settings, min_correspondences=settings.min_correspondences + 1)
+    assert map_registration(other, sensor, localization_map, reuse=registration)[0] is not registration
+    moved = LocalizationMap(dataclasses.replace(grid, origin=(-0.45, -0.5, 0.0)), "room, moved")
+    assert map_registration(settings, sensor, moved, reuse=registration)[0] is not registration
+    assert map_registration(settings, sensor, localization_map, reuse=object())[0] is not registration

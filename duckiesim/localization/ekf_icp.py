@@ -53,9 +53,11 @@ def _floats(values) -> list:
     return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
 
 
-def map_registration(config: RegistrationConfig, sensor, localization_map) -> tuple[ScanToMapRegistration, np.ndarray]:
+def map_registration(config: RegistrationConfig, sensor, localization_map,
+                     reuse=None) -> tuple[ScanToMapRegistration, np.ndarray]:
     """(registration, map points (M, 2)): the scan-to-map registration on ``localization_map`` (a
-    ``base.LocalizationMap``) for ``sensor``'s scans, as ekf-icp registers them."""
+    ``base.LocalizationMap``) for ``sensor``'s scans, as ekf-icp registers them; ``reuse`` if it is
+    that registration already (building one takes seconds on a building's map)."""
     grid = localization_map.grid
     # a grid built from laser scans has its surfaces about one range stddev (of the laser that
     # built it) toward free space
@@ -64,6 +66,9 @@ def map_registration(config: RegistrationConfig, sensor, localization_map) -> tu
     # range sized at 1 cm gated a low-cost unit's far half out: lost for 7 s of 60)
     resolved = config.resolved(sensor.noise_stddev_at(0.5 * sensor.range_max), grid.resolution,
                                localization_map.surface_stddev_m)
+    if isinstance(reuse, ScanToMapRegistration) and reuse.config == resolved \
+            and np.array_equal(reuse.map_points, map_points):
+        return reuse, map_points
     return get_registration(resolved, map_points), map_points
 
 
