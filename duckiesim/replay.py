@@ -416,8 +416,11 @@ def map_at_reference_figures(setup: ReplaySetup, records: RunLog, scored: np.nda
     from duckiesim.map_agreement import map_at_reference
 
     sensor = setup.log.sensor
-    registration, _ = map_registration(setup.config.localization.registration, sensor, setup.localization_map,
-                                       reuse=getattr(setup.localizer, "registration", None))
+    try:
+        registration, _ = map_registration(setup.config.localization.registration, sensor, setup.localization_map,
+                                           reuse=getattr(setup.localizer, "registration", None))
+    except ConfigError as error:  # a map too bare to register on (amcl runs on it): say so, keep the run
+        return {"map_at_reference_scans": 0, "map_at_reference_note": f"not measured: {error}"}
     steps = np.flatnonzero(scored)
     found = map_at_reference(registration, sensor.base_T_laser, sensor.angles, float(sensor.range_max),
                              np.array(records.map_T_base)[steps], setup.log.ranges[setup.indices[steps]],

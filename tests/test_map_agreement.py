@@ -106,3 +106,21 @@ def test_map_registration_reuses_only_the_very_registration_it_would_build(room)
     moved = LocalizationMap(dataclasses.replace(grid, origin=(-0.45, -0.5, 0.0)), "room, moved")
     assert map_registration(settings, sensor, moved, reuse=registration)[0] is not registration
     assert map_registration(settings, sensor, localization_map, reuse=object())[0] is not registration
+
+
+def test_a_map_too_bare_to_register_on_leaves_a_note_not_a_failed_replay():
+    from types import SimpleNamespace
+
+    from duckiesim.config import RunConfig
+    from duckiesim.replay import ReplayOptions, map_at_reference_figures
+
+    bare = rasterize_polygons([_box(1.0, 1.0, 0.05, 0.05)], resolution=0.05, bounds=(0.0, 0.0, 2.0, 2.0))
+    angles = np.linspace(-np.pi, np.pi, BEAMS, endpoint=False)
+    sensor = SensorDescription(angles, 0.05, RANGE_MAX, 0.01, 0.1, BASE_T_LASER)
+    setup = SimpleNamespace(log=SimpleNamespace(sensor=sensor, ranges=np.full((1, BEAMS), 1.0)), config=RunConfig(),
+                            localization_map=LocalizationMap(bare, "one cell"), localizer=object(),
+                            indices=np.array([0]), options=ReplayOptions())
+    records = SimpleNamespace(map_T_base=[[0.5, 0.5, 0.0]])
+    figures = map_at_reference_figures(setup, records, np.array([True]), np.array([False]))
+    assert figures["map_at_reference_scans"] == 0
+    assert figures["map_at_reference_note"].startswith("not measured: registration: the map has only")
