@@ -4,7 +4,8 @@ reference's pose.
 A reference from SLAM (GMapping's solution of a log) is not the truth, and a map built from its
 poses is a frame of its own: where two passes through a corridor disagree by 10 cm along it, the
 map holds the walls of both, and a scan of one pass fits it where the other passes put those walls.
-A localizer that follows the map is then that far from the reference there, however good it is.
+A localizer that follows the map is then about that far from the reference there, however good
+it is.
 
 So, for every scored scan: register it against the map from the reference's pose, with the
 reference's stated uncertainty as the guess's (an oracle handed the answer, asking the map only),
