@@ -380,7 +380,7 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
             error = np.hypot(*(estimates[scored, :2] - reference[scored, :2]).T)
             good = np.nonzero((health[scored] == "tracking") & (error < RECOVERED_M))[0]
             metrics["localized_after_s"] = float(stamps[scored][good[0]] - stamps[0]) if len(good) else None
-            metrics.update(map_at_reference_figures(setup, records, scored, error > WITHIN_M))
+            metrics.update(map_at_reference_figures(setup, np.flatnonzero(scored), reference[scored], error > WITHIN_M))
             odometry = setup.odometry_in_map()[:count]
             odometry_error = np.hypot(*(odometry[scored, :2] - reference[scored, :2]).T)
             metrics.update({"odometry_ate_rmse_m": float(np.sqrt(np.mean(odometry_error ** 2))),
@@ -408,10 +408,12 @@ def summarize_replay(setup: ReplaySetup, records: RunLog, wall_seconds: float) -
     return metrics
 
 
-def map_at_reference_figures(setup: ReplaySetup, records: RunLog, scored: np.ndarray, far: np.ndarray) -> dict:
-    """map_agreement at the scored scans: where the map puts each of them started at the reference's
-    pose (with the registration of the run's ``localization.registration`` settings, whatever the
-    localizer), and at how many of the estimate's far poses (``far``, over the scored) it is far too."""
+def map_at_reference_figures(setup: ReplaySetup, steps: np.ndarray, reference_poses: np.ndarray,
+                             far: np.ndarray) -> dict:
+    """map_agreement at the scored scans (``steps``, replayed scans' numbers, with the reference's
+    ``reference_poses`` there): where the map puts each of them started at the reference's pose
+    (with the registration of the run's ``localization.registration`` settings, whatever the
+    localizer), and at how many of the estimate's far poses (``far``, over them) it is far too."""
     from duckiesim.localization.ekf_icp import map_registration
     from duckiesim.map_agreement import map_at_reference
 
@@ -421,9 +423,8 @@ def map_at_reference_figures(setup: ReplaySetup, records: RunLog, scored: np.nda
                                            reuse=getattr(setup.localizer, "registration", None))
     except ConfigError as error:  # a map too bare to register on (amcl runs on it): say so, keep the run
         return {"map_at_reference_scans": 0, "map_at_reference_note": f"not measured: {error}"}
-    steps = np.flatnonzero(scored)
     found = map_at_reference(registration, sensor.base_T_laser, sensor.angles, float(sensor.range_max),
-                             np.array(records.map_T_base)[steps], setup.log.ranges[setup.indices[steps]],
+                             reference_poses, setup.log.ranges[setup.indices[steps]],
                              reference_covariance(setup.options))
     return found.summary(far)
 

@@ -120,7 +120,6 @@ def test_a_map_too_bare_to_register_on_leaves_a_note_not_a_failed_replay():
     setup = SimpleNamespace(log=SimpleNamespace(sensor=sensor, ranges=np.full((1, BEAMS), 1.0)), config=RunConfig(),
                             localization_map=LocalizationMap(bare, "one cell"), localizer=object(),
                             indices=np.array([0]), options=ReplayOptions())
-    records = SimpleNamespace(map_T_base=[[0.5, 0.5, 0.0]])
-    figures = map_at_reference_figures(setup, records, np.array([True]), np.array([False]))
+    figures = map_at_reference_figures(setup, np.array([0]), np.array([[0.5, 0.5, 0.0]]), np.array([False]))
     assert figures["map_at_reference_scans"] == 0
     assert figures["map_at_reference_note"].startswith("not measured: registration: the map has only")
